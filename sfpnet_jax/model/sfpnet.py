@@ -68,12 +68,27 @@ def positional_embedding(xyz: Array) -> Array:
 
 
 def torch_default_init(key, shape, dtype=jnp.float32):
-    """PyTorch/spconv default init U(-1/sqrt(fan_in), 1/sqrt(fan_in)); fan_in = all but last dim."""
+    """PyTorch/spconv default weight init U(-1/sqrt(fan_in), 1/sqrt(fan_in)); fan_in = all but
+    the last dim (``[in, out]`` Dense kernels: in; ``[K, C_in, C_out]`` conv kernels: K C_in).
+
+    ``kaiming_uniform_(a=sqrt(5))`` of ``nn.Linear`` and spconv's ``reset_parameters`` reduce to
+    this bound: gain sqrt(2 / (1 + 5)) times sqrt(3 / fan_in) = 1 / sqrt(fan_in)."""
     fan_in = 1
     for s in shape[:-1]:
         fan_in *= s
     bound = 1.0 / jnp.sqrt(fan_in)
     return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+
+def torch_bias_init(fan_in: int):
+    """PyTorch/spconv default bias init U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (``nn.Linear``: fan_in
+    = in features; spconv: kernel volume times input channels)."""
+
+    def init(key, shape, dtype=jnp.float32):
+        bound = 1.0 / jnp.sqrt(float(fan_in))
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
 
 
 class SubMConv(nn.Module):
@@ -86,7 +101,9 @@ class SubMConv(nn.Module):
     @nn.compact
     def __call__(self, x: Array, level: Level) -> Array:
         kernel = self.param("kernel", torch_default_init, (self.spec.volume, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,)) if self.use_bias else None
+        fan_in = self.spec.volume * x.shape[-1]
+        bias = (self.param("bias", torch_bias_init(fan_in), (self.features,))
+                if self.use_bias else None)
         kernel = kernel.astype(x.dtype)
         bias = None if bias is None else bias.astype(x.dtype)
         if self.spec.volume == 1:
@@ -146,14 +163,15 @@ class LayerNorm(nn.Module):
 
 
 class Dense(nn.Module):
-    """Linear layer, kernel [in, out] (FocalNet's trunc-normal(0.02) init, zero bias)."""
+    """Linear layer, kernel [in, out], initialised as ``torch.nn.Linear`` (weights and bias
+    U(+-1/sqrt(in))): the authors' modules keep PyTorch's defaults."""
 
     features: int
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        return nn.Dense(self.features, kernel_init=nn.initializers.truncated_normal(0.02),
-                        dtype=x.dtype, name="dense")(x)
+        return nn.Dense(self.features, kernel_init=torch_default_init,
+                        bias_init=torch_bias_init(x.shape[-1]), dtype=x.dtype, name="dense")(x)
 
 
 def drop_path(x: Array, rate: float, rng: Array | None, deterministic: bool) -> Array:

@@ -1,0 +1,81 @@
+"""Initialisation matches the authors' modules (PyTorch / spconv defaults), parameter type by type.
+
+The formulas, from ``torch.nn.Linear.reset_parameters`` and spconv 2.x
+``SparseConvolution.reset_parameters`` (``kaiming_uniform_(a=sqrt(5))`` and a bias bound of
+``1/sqrt(fan_in)``): every weight and bias is U(-b, b) with b = 1/sqrt(fan_in), where
+fan_in = in_features (Linear) or kernel volume x input channels (sparse convs, including the 1x1
+``h`` / ``i_branch`` and the 2^3 down/up convs); BatchNorm and LayerNorm start at scale 1, shift 0
+(the authors' ``set_bn_init`` and LayerNorm's default).
+"""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from sfpnet_jax.model.config import SFPNetConfig
+from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
+
+CFG = SFPNetConfig(m=16, layers=(16, 32, 48), block_reps=1, classes=7, input_c=4)
+
+
+@pytest.fixture(scope="module")
+def params():
+    variables = jax.jit(SFPNet(CFG).init)(jax.random.PRNGKey(3), dummy_batch(CFG))
+    return {jax.tree_util.keystr(p): np.asarray(x)
+            for p, x in jax.tree_util.tree_flatten_with_path(variables["params"])[0]}
+
+
+NORMS = ("bn", "bn1", "bn2", "ln", "norm1", "norm2")
+
+
+def expected_bound(path: str, shapes: dict) -> float | None:
+    """The PyTorch bound of a parameter (None: a norm parameter, checked separately)."""
+    parts = [p.strip("[]'") for p in path.split("][")]
+    module, leaf = parts[-2], parts[-1]
+    if module in NORMS:
+        return None
+    if module == "dense":           # nn.Linear: [in, out] kernel, fan_in = in
+        kernel = shapes[path.replace("['bias']", "['kernel']")]
+        return 1.0 / math.sqrt(kernel[0])
+    # sparse convs: [K, C_in, C_out] kernels (subm, down, up), fan_in = K * C_in for both
+    kernel = shapes[path.replace("['bias']", "['kernel']")] if leaf == "bias" else shapes[path]
+    assert len(kernel) == 3, path
+    return 1.0 / math.sqrt(kernel[0] * kernel[1])
+
+
+def test_every_parameter_follows_the_pytorch_formula(params):
+    shapes = {k: v.shape for k, v in params.items()}
+    seen = {"dense_kernel": 0, "dense_bias": 0, "conv_kernel": 0, "conv_bias": 0, "norm": 0}
+    for path, x in params.items():
+        b = expected_bound(path, shapes)
+        leaf = "bias" if path.endswith("['bias']") else "scale" if path.endswith("['scale']") else "kernel"
+        if b is None:
+            np.testing.assert_array_equal(x, 1.0 if leaf == "scale" else 0.0, err_msg=path)
+            seen["norm"] += 1
+            continue
+        kind = ("dense_" if "['dense']" in path else "conv_") + leaf
+        seen[kind] += 1
+        assert np.abs(x).max() <= b * (1 + 1e-6), f"{path}: |w| exceeds 1/sqrt(fan_in) = {b:.4g}"
+        if x.size >= 500:
+            # U(-b, b): std b/sqrt(3), max |w| close to b, mean near 0
+            std = x.std()
+            assert abs(std / (b / math.sqrt(3)) - 1) < 0.1, f"{path}: std {std:.4g} vs {b / math.sqrt(3):.4g}"
+            assert np.abs(x).max() > 0.95 * b, path
+            assert abs(x.mean()) < 4 * b / math.sqrt(3 * x.size), path
+        else:
+            assert np.abs(x).max() > 0.2 * b, f"{path}: looks zero-initialised"
+    # every type of parameter is present and checked
+    assert all(n > 0 for n in seen.values()), seen
+
+
+def test_sfpm_branch_and_head_scales(params):
+    """The numbers that motivated the change: SFPM's f/proj and the head start at 1/sqrt(C)."""
+    f = params["['unet']['focalblk']['modulation']['f']['dense']['kernel']"]
+    proj_bias = params["['unet']['focalblk']['modulation']['proj']['dense']['bias']"]
+    h_bias = params["['unet']['focalblk']['modulation']['h']['bias']"]
+    head = params["['linear']['dense']['kernel']"]
+    assert abs(f.std() - 1 / math.sqrt(3 * 16)) < 0.1 / math.sqrt(3 * 16)
+    assert abs(head.std() - 1 / math.sqrt(3 * 16)) < 0.15 / math.sqrt(3 * 16)
+    assert np.abs(proj_bias).max() > 0.05 and np.abs(h_bias).max() > 0.05   # not zero biases
