@@ -340,4 +340,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from sfpnet_jax.cli import run
+
+    sys.exit(run(main))

@@ -1,7 +1,9 @@
 """PandaSet (PandarGT) reader on pickled DataFrames in the native layout."""
 
+import gzip
 import json
 import os
+import shutil
 import sys
 
 import numpy as np
@@ -13,11 +15,17 @@ from sfpnet_jax.data import DatasetError, PandaSet, get_dataset  # noqa: E402
 from sfpnet_jax.data.pandaset import (  # noqa: E402
     PANDASET_CLASS_IDS,
     PANDASET_CLASSES,
+    PANDASET_LAYOUT,
+    pandar64_to_pandargt,
     pandaset_split,
     quaternion_to_matrix,
+    read_pickled_frame,
     sensor_to_world,
     world_to_sensor,
 )
+from sfpnet_jax.errors import UserInputError  # noqa: E402
+
+FIXTURE = os.path.join(os.path.dirname(__file__), "data", "pandas-1.0.5")
 
 C = {n: i for i, n in enumerate(PANDASET_CLASSES)}
 ID_TO_EXPECTED = [
@@ -104,14 +112,18 @@ def test_quaternion_and_pose_round_trip():
 def test_points_in_sensor_frame_and_labels(root):
     r, truth = root
     ds = PandaSet(r, "train")
+    p64 = PandaSet(r, "train", frame="pandar64")
+    assert ds.frame == "pandargt" and PandaSet(r, "train", sensor=0).frame == "pandar64"
     assert ds.info.lidar_kind == "solid_state" and ds.info.num_input_channels == 4
     for i, fid in enumerate(ds.frame_ids):
         seq, k = fid.split("/")
-        sensor, d, cls = truth[(seq, int(k))]
+        sensor, d, cls = truth[(seq, int(k))]  # sensor: the poses.json (Pandar64) frame
         f = ds[i]
         keep = d == 1
         assert f.points.shape == (keep.sum(), 4) and f.points.dtype == np.float32
-        np.testing.assert_allclose(f.points[:, :3], sensor[keep], atol=2e-4)
+        np.testing.assert_allclose(p64[i].points[:, :3], sensor[keep], atol=2e-4)
+        np.testing.assert_allclose(f.points[:, :3], pandar64_to_pandargt(sensor[keep]), atol=2e-4)
+        assert np.abs(f.points[:, :3] - sensor[keep]).max() > 1.0  # the extrinsic is applied
         exp = dict(ID_TO_EXPECTED)
         np.testing.assert_array_equal(f.labels, [exp[c] for c in cls[keep]])
         assert np.all((f.points[:, 3] >= 0) & (f.points[:, 3] <= 255))
@@ -194,3 +206,170 @@ def test_time_feature_is_relative(root):
     f = PandaSet(r, "train", feature_columns=("i", "t"))[0]
     t = f.points[:, 4]
     assert t.min() == 0.0 and 0.0 < t.max() < 0.1
+
+
+
+def test_pandargt_extrinsic_geometry(root):
+    # The published front_gt entry: the PandarGT sits ~0.6 m ahead of (Pandar64 -y, the
+    # vehicle's front by the devkit's camera calibration) and ~0.3 m above the Pandar64, turned
+    # ~180 deg about z, so its +y is the Pandar64's -y (forward).
+    gt_origin_in_p64 = np.array([[0.0241, -0.5981, 0.3152]])
+    np.testing.assert_allclose(pandar64_to_pandargt(gt_origin_in_p64), [[0, 0, 0]], atol=2e-4)
+    ahead = pandar64_to_pandargt(np.array([[0.0, -20.0, 0.0]]))[0]
+    assert 19.0 < ahead[1] < 19.6 and abs(ahead[0]) < 1.0 and abs(ahead[2]) < 1.0
+    up = pandar64_to_pandargt(np.array([[0.0, 0.0, 1.0]])) - pandar64_to_pandargt(np.zeros((1, 3)))
+    np.testing.assert_allclose(np.linalg.norm(up), 1.0, atol=1e-9)
+    assert up[0, 2] > 0.99
+    r, _ = root
+    with pytest.raises(UserInputError, match="unknown frame 'lidar'"):
+        PandaSet(r, "all", frame="lidar")
+
+
+# ---------------------------------------------------------------------------------------------
+# Uncompressed frames (NN.pkl), as the copies on the public dataset hubs ship them
+
+
+def decompress_tree(src: str, dst: str) -> None:
+    """Copy a PandaSet root, every NN.pkl.gz written as the NN.pkl it decompresses to."""
+    for dirpath, _, files in os.walk(src):
+        out = os.path.join(dst, os.path.relpath(dirpath, src))
+        os.makedirs(out, exist_ok=True)
+        for name in files:
+            if name.endswith(".pkl.gz"):
+                with gzip.open(os.path.join(dirpath, name), "rb") as fi, \
+                        open(os.path.join(out, name[: -len(".gz")]), "wb") as fo:
+                    shutil.copyfileobj(fi, fo)
+            else:
+                shutil.copy(os.path.join(dirpath, name), os.path.join(out, name))
+
+
+def test_decompressed_layout_matches_gzipped(root, tmp_path):
+    r, _ = root
+    plain = str(tmp_path / "plain")
+    decompress_tree(r, plain)
+    lidar = os.listdir(os.path.join(plain, "001", "lidar"))
+    assert "00.pkl" in lidar and not any(n.endswith(".gz") for n in lidar)
+    for split in ("train", "val", "all"):
+        a, b = get_dataset("pandaset", r, split), get_dataset("pandaset", plain, split)
+        assert a.frame_ids == b.frame_ids and len(b) > 0
+        for i in range(len(a)):
+            fa, fb = a[i], b[i]
+            np.testing.assert_array_equal(fa.points, fb.points)
+            np.testing.assert_array_equal(fa.labels, fb.labels)
+            assert fb.path.endswith(".pkl") and fa.path.endswith(".pkl.gz")
+
+
+def test_mixed_files_prefer_gzipped(root, tmp_path):
+    r, _ = root
+    mixed = str(tmp_path / "mixed")
+    shutil.copytree(r, mixed)
+    ldir = os.path.join(mixed, "001", "lidar")
+    sdir = os.path.join(mixed, "001", "annotations", "semseg")
+    # frame 00: both forms, the .pkl a decoy that must not be read
+    pd.DataFrame({"x": [0.0]}).to_pickle(os.path.join(ldir, "00.pkl"), compression=None)
+    pd.DataFrame({"class": [1]}).to_pickle(os.path.join(sdir, "00.pkl"), compression=None)
+    # frame 01: lidar uncompressed only, semseg uncompressed only
+    for d in (ldir, sdir):
+        with gzip.open(os.path.join(d, "01.pkl.gz"), "rb") as fi, open(os.path.join(d, "01.pkl"), "wb") as fo:
+            shutil.copyfileobj(fi, fo)
+        os.remove(os.path.join(d, "01.pkl.gz"))
+    ref, ds = PandaSet(r, "train"), PandaSet(mixed, "train")
+    assert ds.frame_ids == ref.frame_ids  # 00 counted once
+    assert ds[0].path.endswith(os.path.join("001", "lidar", "00.pkl.gz"))
+    assert ds[1].path.endswith(os.path.join("001", "lidar", "01.pkl"))
+    for i in (0, 1):
+        np.testing.assert_array_equal(ds[i].points, ref[i].points)
+        np.testing.assert_array_equal(ds[i].labels, ref[i].labels)
+
+
+def test_layout_error_names_both_forms(tmp_path):
+    r = tmp_path / "noframes"
+    for sub in ("lidar", os.path.join("annotations", "semseg")):
+        os.makedirs(r / "001" / sub)
+    (r / "001" / "lidar" / "00.bin").write_bytes(b"")  # not a PandaSet frame
+    with pytest.raises(DatasetError, match=r"no lidar/NN\.pkl\.gz or lidar/NN\.pkl frames") as e:
+        PandaSet(str(r), "all")
+    msg = str(e.value)
+    assert "Expected layout" in msg and "or 00.pkl" in msg and "00.pkl.gz" in msg
+    assert "or 00.pkl" in PANDASET_LAYOUT
+
+
+def test_bad_uncompressed_frames(tmp_path):
+    r = _single(tmp_path, [1, 1, 1], [7, 7, 7])
+    decompress_tree(r, str(tmp_path / "plain"))
+    p = str(tmp_path / "plain")
+    lid = os.path.join(p, "001", "lidar", "00.pkl")
+    sem = os.path.join(p, "001", "annotations", "semseg", "00.pkl")
+    assert PandaSet(p, "all")[0].num_points == 3
+    data = open(lid, "rb").read()
+    open(lid, "wb").write(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="truncated or corrupt pickle") as e:
+        PandaSet(p, "all")[0]
+    assert lid in str(e.value)
+    open(lid, "wb").write(data)
+    with open(sem, "wb") as f:  # a pickle, but not of a DataFrame
+        f.write(__import__("pickle").dumps([1, 2, 3]))
+    with pytest.raises(DatasetError, match="expected a pickled pandas DataFrame, got list") as e:
+        PandaSet(p, "all")[0]
+    assert sem in str(e.value)
+    os.remove(sem)
+    with pytest.raises(DatasetError, match=r"semseg/00\.pkl\.gz \(or 00\.pkl\): semseg file missing"):
+        PandaSet(p, "all")[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Pickles written by pandas 1.0.5 (tests/data/pandas-1.0.5/README.md)
+
+
+def _fixture_recipe():
+    """The fixture's values, regenerated from its recipe (numpy's legacy stream, seed 0)."""
+    rs = np.random.RandomState(0)
+    n = 40
+    cols = {"x": rs.uniform(-50, 50, n), "y": rs.uniform(-50, 50, n), "z": rs.uniform(-2, 5, n),
+            "i": rs.uniform(0, 255, n), "t": 1.5e9 + rs.uniform(0, 0.1, n)}
+    cols["d"] = rs.randint(0, 2, n).astype(np.int64)
+    cls = rs.randint(1, 43, n).astype(np.int64)
+    return cols, cls
+
+
+@pytest.mark.parametrize("name", ["lidar_00.pkl.gz", "lidar_00.pkl"])
+def test_pandas_1_0_5_lidar_pickle(name):
+    df = read_pickled_frame(os.path.join(FIXTURE, name))
+    cols, _ = _fixture_recipe()
+    assert list(df.columns) == ["x", "y", "z", "i", "t", "d"] and len(df) == 40
+    assert [str(t) for t in df.dtypes] == ["float64"] * 5 + ["int64"]
+    np.testing.assert_array_equal(df.index.to_numpy(), np.arange(40))
+    for c, v in cols.items():
+        np.testing.assert_array_equal(df[c].to_numpy(), v)  # bit for bit
+    assert set(df["d"].unique()) == {0, 1} and int(df["d"].sum()) == 21
+    assert (df["x"].abs() <= 50).all() and df["z"].between(-2, 5).all()
+
+
+def test_pandas_1_0_5_semseg_pickle():
+    sem = read_pickled_frame(os.path.join(FIXTURE, "semseg_00.pkl.gz"))
+    _, cls = _fixture_recipe()
+    assert list(sem.columns) == ["class"] and str(sem["class"].dtype) == "int64"
+    np.testing.assert_array_equal(sem["class"].to_numpy(), cls)
+    assert sem["class"].between(1, 42).all()
+
+
+@pytest.mark.parametrize("lidar_name", ["lidar_00.pkl.gz", "lidar_00.pkl"])
+def test_pandas_1_0_5_frame_through_reader(tmp_path, lidar_name):
+    """The old pickles as one PandaSet frame, read end to end (identity pose, frame pandar64)."""
+    r = tmp_path / "old"
+    suffix = ".pkl.gz" if lidar_name.endswith(".gz") else ".pkl"
+    for sub in ("lidar", os.path.join("annotations", "semseg")):
+        os.makedirs(r / "001" / sub)
+    shutil.copy(os.path.join(FIXTURE, lidar_name), r / "001" / "lidar" / f"00{suffix}")
+    shutil.copy(os.path.join(FIXTURE, "semseg_00.pkl.gz"), r / "001" / "annotations" / "semseg" / "00.pkl.gz")
+    identity = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "heading": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}}
+    (r / "001" / "lidar" / "poses.json").write_text(json.dumps([identity]))
+    (r / "001" / "annotations" / "semseg" / "classes.json").write_text(
+        json.dumps({str(i): n for i, n in PANDASET_CLASS_IDS.items()}))
+    f = PandaSet(str(r), "all", frame="pandar64")[0]
+    cols, cls = _fixture_recipe()
+    keep = cols["d"] == 1
+    np.testing.assert_allclose(f.points[:, :3], np.stack([cols[c][keep] for c in "xyz"], 1), atol=1e-5)
+    np.testing.assert_allclose(f.points[:, 3], cols["i"][keep], rtol=1e-6)
+    exp = PandaSet(str(r), "all").label_table("001").to_class(cls[keep])
+    np.testing.assert_array_equal(f.labels, exp)

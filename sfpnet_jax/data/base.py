@@ -24,12 +24,14 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
+from sfpnet_jax.errors import UserInputError
+
 IGNORE_LABEL = 255
 
 LIDAR_KINDS = ("spinning", "solid_state", "hybrid_solid")
 
 
-class DatasetError(ValueError):
+class DatasetError(UserInputError):
     """Bad or missing dataset input. The message names the file or frame."""
 
 

@@ -6,19 +6,38 @@ Native layout (as downloaded, one folder per sequence)::
     ├── 001/
     │   ├── lidar/
     │   │   ├── 00.pkl.gz          gzipped pickled pandas.DataFrame: x y z i t d (WORLD frame)
+    │   │   │   (or 00.pkl)        the same, uncompressed (the copies on the public dataset hubs)
     │   │   ├── ...                d == 0: Pandar64 (spinning), d == 1: PandarGT
     │   │   └── poses.json         [{"position": {x,y,z}, "heading": {w,x,y,z}}, ...] one per frame
     │   └── annotations/
     │       └── semseg/
     │           ├── 00.pkl.gz      DataFrame, column 'class' (ids 1..42), one row per lidar row
+    │           │   (or 00.pkl)
     │           └── classes.json   {"1": "Smoke", ..., "42": "Other Static Object"}
     └── ...
 
 Only sequences with ``annotations/semseg`` are used (about 76 of 103).
-Points are the rows with ``d == 1``, brought from world into the frame of
-``lidar/poses.json`` (the pose the devkit's ``lidar_points_to_ego`` uses):
-``p_sensor = R^T (p_world - t)``, with R from the (w, x, y, z) heading
-quaternion. Frame id ``'<seq>/<NN>'``.
+``NN.pkl.gz`` and ``NN.pkl`` are accepted per file (a folder may mix them);
+where both exist the ``.pkl.gz`` is read. Whether a file is gzipped is read
+from its first bytes, not its name.
+
+Frame. Points are the rows with ``d == 1`` (PandarGT). ``lidar/poses.json``
+holds the Pandar64's pose per frame (the devkit's ``lidar_points_to_ego``
+inverts it): ``p_64 = R^T (p_world - t)``, R from the (w, x, y, z) heading
+quaternion. With ``frame="pandar64"`` points stay there: the Pandar64's own
+frame at that frame's pose (origin at the Pandar64; by the devkit's camera
+calibration x points to the vehicle's left, y to its rear, z up along the
+sensor's axis; it rolls and pitches with the vehicle, so it is not
+gravity-aligned, and it is not the vehicle's rear-axle ego frame). The default
+(``frame="pandargt"`` with ``sensor=1``) then applies the PandarGT's static
+extrinsic that the dataset authors published with the devkit
+(:data:`PANDARGT_FROM_PANDAR64`, cited there): ``p_gt = R_gt p_64 + t_gt``,
+the PandarGT's own frame (x to the right, y forward, z up; origin at the
+PandarGT, which that calibration puts 0.6 m ahead of and 0.3 m above the
+Pandar64). Accuracy is that of poses.json and of this static calibration;
+nothing here re-estimates either (NeuRAD's PandaSet parser reports the lidar
+poses as inaccurate and rebuilds them from the front camera's pose; not done
+here). Frame id ``'<seq>/<NN>'``.
 
 Splits: sequences with semseg, sorted by name; every 5th (index 4, 9, 14,
 ... in that order) is ``'val'``, the rest ``'train'`` (4:1, deterministic);
@@ -61,6 +80,7 @@ import gzip
 import json
 import os
 import pickle
+import zlib
 from typing import Sequence
 
 import numpy as np
@@ -77,6 +97,7 @@ from .base import (
     default_palette,
     layout_error,
 )
+from ..errors import UserInputError
 
 PANDASET_CLASSES = (
     "reflection", "vegetation", "ground", "road", "lane line", "stop line", "sidewalk", "car",
@@ -148,11 +169,13 @@ PANDASET_LAYOUT = """\
   ├── 001/
   │   ├── lidar/
   │   │   ├── 00.pkl.gz           gzipped pandas DataFrame, columns x,y,z,i,t,d (world frame)
+  │   │   │   or 00.pkl           the same, uncompressed (either per file; .pkl.gz read where both exist)
   │   │   ├── ...                 (d==1: PandarGT, d==0: Pandar64)
   │   │   └── poses.json          one {"position":{x,y,z},"heading":{w,x,y,z}} per frame
   │   └── annotations/
   │       └── semseg/
   │           ├── 00.pkl.gz       gzipped pandas DataFrame, column 'class' (1..42), one row per lidar row
+  │           │   or 00.pkl       the same, uncompressed
   │           ├── ...
   │           └── classes.json    {"1": "Smoke", ..., "42": "Other Static Object"}
   ├── 002/
@@ -160,6 +183,27 @@ PANDASET_LAYOUT = """\
 """
 
 LIDAR_COLUMNS = ("x", "y", "z", "i", "t", "d")
+
+# Frame files, in order of preference where several exist for one frame.
+FRAME_SUFFIXES = (".pkl.gz", ".pkl")
+
+# The PandarGT's static extrinsic relative to the Pandar64, as published by the dataset
+# authors in the PandaSet devkit: docs/static_extrinsic_calibration.yaml, entry ``front_gt``
+# (https://github.com/scaleapi/pandaset-devkit/blob/master/docs/static_extrinsic_calibration.yaml,
+# added in commit f7447e0, 2020-06-02; ``main_pandar64`` there is the identity). The file does
+# not state its direction; the transform maps Pandar64 coordinates INTO the sensor's,
+# p_sensor = R p_64 + t: read that way its six camera entries put the cameras on the roof
+# around the Pandar64, each looking out a different way (front, back, left, right, front-left,
+# front-right), while the opposite reading makes all six look the same way, and NeuRAD's
+# PandaSet parser (georghess/neurad-studio, nerfstudio/data/dataparsers/pandaset_dataparser.py)
+# composes the front_camera entry the same way (camera-to-world @ entry = lidar-to-world).
+PANDARGT_FROM_PANDAR64: dict = {
+    "heading": {"w": 0.021475754959146356, "x": -0.002060907279494794,
+                "y": 0.01134678181520767, "z": 0.9997028534282365},
+    "position": {"x": -0.000451117754, "y": -0.605646431446, "z": -0.301525235176},
+}
+
+PANDASET_FRAMES = ("pandargt", "pandar64")
 
 
 def quaternion_to_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
@@ -193,8 +237,38 @@ def world_to_sensor(points: np.ndarray, pose: dict) -> np.ndarray:
 
 
 def sensor_to_world(points: np.ndarray, pose: dict) -> np.ndarray:
+    """p_world = R p_sensor + t, float64."""
     r, t = pose_to_rt(pose)
     return np.asarray(points, np.float64) @ r.T + t
+
+
+def pandar64_to_pandargt(points: np.ndarray) -> np.ndarray:
+    """Pandar64-frame points into the PandarGT's frame, ``p_gt = R p_64 + t``
+    (:data:`PANDARGT_FROM_PANDAR64`), float64."""
+    return sensor_to_world(points, PANDARGT_FROM_PANDAR64)
+
+
+def find_frame_file(folder: str, stem: str) -> str | None:
+    """``folder/stem.pkl.gz`` if it exists, else ``folder/stem.pkl``, else None."""
+    for suffix in FRAME_SUFFIXES:
+        path = os.path.join(folder, stem + suffix)
+        if os.path.isfile(path):
+            return path
+    return None
+
+
+def frame_stems(folder: str) -> list[str]:
+    """The frame stems (``'00'``, ``'01'``, ...) of the ``NN.pkl.gz`` / ``NN.pkl`` files in
+    ``folder`` (NN all digits: the index into poses.json), in numeric order."""
+    stems = set()
+    for name in os.listdir(folder):
+        for suffix in FRAME_SUFFIXES:
+            if name.endswith(suffix):
+                stem = name[: -len(suffix)]
+                if stem.isdigit():
+                    stems.add(stem)
+                break
+    return sorted(stems, key=lambda s: (len(s), s))
 
 
 def _require_pandas():
@@ -209,14 +283,29 @@ def _require_pandas():
 
 
 def read_pickled_frame(path: str):
-    """Load a gzipped pickled DataFrame, with errors naming the file."""
+    """Load a pickled DataFrame, gzipped (``.pkl.gz``) or not (``.pkl``), with errors naming
+    the file. Whether it is gzipped is read from the file's first two bytes."""
     pd = _require_pandas()
     try:
-        return pd.read_pickle(path, compression="gzip")
+        with open(path, "rb") as f:
+            gzipped = f.read(2) == b"\x1f\x8b"
     except FileNotFoundError as e:
         raise DatasetError(f"{path}: file missing") from e
-    except (EOFError, OSError, gzip.BadGzipFile, pickle.UnpicklingError, ValueError) as e:
-        raise DatasetError(f"{path}: truncated or corrupt gzipped pickle: {e}") from e
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read: {e}") from e
+    kind = "gzipped pickle" if gzipped else "pickle"
+    try:
+        df = pd.read_pickle(path, compression="gzip" if gzipped else None)
+    except (EOFError, OSError, gzip.BadGzipFile, zlib.error, pickle.UnpicklingError, ValueError) as e:
+        raise DatasetError(f"{path}: truncated or corrupt {kind}: {type(e).__name__}: {e}") from e
+    except (AttributeError, ImportError, TypeError, KeyError, IndexError) as e:
+        raise DatasetError(
+            f"{path}: the installed pandas {pd.__version__} cannot unpickle this {kind} "
+            f"(corrupt, or written by an incompatible pandas): {type(e).__name__}: {e}"
+        ) from e
+    if not isinstance(df, pd.DataFrame):
+        raise DatasetError(f"{path}: expected a pickled pandas DataFrame, got {type(df).__name__}")
+    return df
 
 
 def pandaset_label_table(classes: dict, source: str = "classes.json") -> LabelTable:
@@ -244,15 +333,17 @@ def pandaset_split(sequences: Sequence[str], split: str) -> tuple[str, ...]:
         return tuple(s for i, s in enumerate(seqs) if i % 5 != 4)
     if split == "val":
         return tuple(s for i, s in enumerate(seqs) if i % 5 == 4)
-    raise ValueError(f"PandaSet: unknown split {split!r}; choose from ['train', 'val', 'all'] (no test split)")
+    raise UserInputError(f"PandaSet: unknown split {split!r}; choose from ['train', 'val', 'all'] (no test split)")
 
 
 class PandaSet(LidarDataset):
-    """PandaSet semantic segmentation, PandarGT points in the sensor frame.
+    """PandaSet semantic segmentation, PandarGT points in the PandarGT's frame.
 
     Points [P, 3+F], ``feature_columns`` from ('i', 't'), default ('i',)
     (intensity, raw 0..255 times ``intensity_scale``; 't' is given as
-    seconds since the frame's first point).
+    seconds since the frame's first point). ``frame``: ``'pandargt'`` (default
+    for ``sensor=1``) or ``'pandar64'`` (default for ``sensor=0``: the frame of
+    ``lidar/poses.json``); see the module docstring for what each frame is.
     """
 
     def __init__(
@@ -263,6 +354,7 @@ class PandaSet(LidarDataset):
         intensity_scale: float = 1.0,
         sensor: int = 1,
         on_bad_frame: str = "raise",
+        frame: str | None = None,
     ):
         super().__init__(split, on_bad_frame)
         if not root or not os.path.isdir(root):
@@ -275,6 +367,11 @@ class PandaSet(LidarDataset):
         self.info = PANDASET_INFO.with_features(self.feature_columns)
         self.intensity_scale = float(intensity_scale)
         self.sensor = int(sensor)
+        if frame is None:
+            frame = "pandargt" if self.sensor == 1 else "pandar64"
+        if frame not in PANDASET_FRAMES:
+            raise UserInputError(f"PandaSet: unknown frame {frame!r}; choose from {list(PANDASET_FRAMES)}")
+        self.frame = frame
         seq_dirs = sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d, "lidar")))
         with_semseg = [d for d in seq_dirs if os.path.isdir(os.path.join(root, d, "annotations", "semseg"))]
         self.sequences_without_semseg = tuple(d for d in seq_dirs if d not in with_semseg)
@@ -287,15 +384,16 @@ class PandaSet(LidarDataset):
         self.sequences = pandaset_split(with_semseg, split)
         self._tables: dict[str, LabelTable] = {}
         self._poses: dict[str, list] = {}
+        self._lidar_files: dict[tuple[str, str], str] = {}
         for seq in self.sequences:
             ldir = os.path.join(root, seq, "lidar")
-            stems = sorted((f[: -len(".pkl.gz")] for f in os.listdir(ldir) if f.endswith(".pkl.gz")),
-                           key=lambda s: (len(s), s))
-            for stem in stems:
+            for stem in frame_stems(ldir):
+                self._lidar_files[(seq, stem)] = find_frame_file(ldir, stem)
                 self._items.append((seq, stem))
                 self.frame_ids.append(f"{seq}/{stem}")
         if not self._items:
-            raise layout_error(f"PandaSet: no lidar/*.pkl.gz frames for split {split!r}", root, PANDASET_LAYOUT)
+            raise layout_error(f"PandaSet: no lidar/NN.pkl.gz or lidar/NN.pkl frames for split {split!r} "
+                               f"(sequences {list(self.sequences)})", root, PANDASET_LAYOUT)
         self._finalize_index()
 
     # -- per-sequence metadata ------------------------------------------------
@@ -336,23 +434,29 @@ class PandaSet(LidarDataset):
 
     # -- reading ----------------------------------------------------------------
     def _item_path(self, item) -> str:
+        return self._lidar_files[item]
+
+    def _semseg_path(self, item) -> str | None:
         seq, stem = item
-        return os.path.join(self.root, seq, "lidar", stem + ".pkl.gz")
+        return find_frame_file(os.path.join(self.root, seq, "annotations", "semseg"), stem)
+
+    def _semseg_missing(self, item) -> str:
+        seq, stem = item
+        base = os.path.join(self.root, seq, "annotations", "semseg", stem)
+        return f"{base}.pkl.gz (or {stem}.pkl)"
 
     def _precheck(self, item):
-        seq, stem = item
         p = self._item_path(item)
         if os.path.getsize(p) == 0:
             return p, "empty file"
-        s = os.path.join(self.root, seq, "annotations", "semseg", stem + ".pkl.gz")
-        if not os.path.exists(s):
-            return s, "semseg file missing"
+        if self._semseg_path(item) is None:
+            return self._semseg_missing(item), "semseg file missing"
         return None
 
     def _load(self, item) -> Frame:
         seq, stem = item
         lpath = self._item_path(item)
-        spath = os.path.join(self.root, seq, "annotations", "semseg", stem + ".pkl.gz")
+        spath = self._semseg_path(item)
         df = read_pickled_frame(lpath)
         missing = [c for c in ("x", "y", "z", "d", *self.feature_columns) if c not in df.columns]
         if missing:
@@ -363,8 +467,8 @@ class PandaSet(LidarDataset):
             raise DatasetError(
                 f"{os.path.join(self.root, seq, 'lidar', 'poses.json')}: {len(poses)} poses, no pose for frame {stem}"
             )
-        if not os.path.exists(spath):
-            raise DatasetError(f"{spath}: semseg file missing for {lpath}")
+        if spath is None:
+            raise DatasetError(f"{self._semseg_missing(item)}: semseg file missing for {lpath}")
         sem = read_pickled_frame(spath)
         if "class" not in sem.columns:
             raise DatasetError(f"{spath}: semseg DataFrame lacks column 'class'; has {list(sem.columns)}")
@@ -375,6 +479,8 @@ class PandaSet(LidarDataset):
         if n == 0:
             raise DatasetError(f"{lpath}: empty frame: no points with d == {self.sensor} (PandarGT)")
         xyz = world_to_sensor(df[["x", "y", "z"]].to_numpy()[keep], poses[fi])
+        if self.frame == "pandargt":
+            xyz = pandar64_to_pandargt(xyz)
         cols = [xyz.astype(np.float32)]
         for c in self.feature_columns:
             v = df[c].to_numpy()[keep].astype(np.float64)

@@ -14,12 +14,13 @@ import jax
 import numpy as np
 from flax import traverse_util
 
+from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
 from sfpnet_jax.sparse.spconv_layout import from_spconv, linear_from_torch
 
 
-class CheckpointMismatch(ValueError):
+class CheckpointMismatch(UserInputError):
     """The checkpoint does not fit the configured model."""
 
 

@@ -22,12 +22,13 @@ import jax
 import numpy as np
 from flax import struct
 
+from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.sparse import tables
 from sfpnet_jax.sparse.ops import Rulebook
 from sfpnet_jax.sparse.tables import DEFAULT_TILE, KernelSpec
 
 
-class CapacityError(ValueError):
+class CapacityError(UserInputError):
     """A batch does not fit the largest capacity of the policy."""
 
 

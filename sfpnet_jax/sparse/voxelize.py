@@ -18,8 +18,10 @@ from typing import Literal, Sequence
 
 import numpy as np
 
+from sfpnet_jax.errors import UserInputError
 
-class VoxelizationError(ValueError):
+
+class VoxelizationError(UserInputError):
     """Bad input to the voxelizer (names the frame when one is given)."""
 
 
