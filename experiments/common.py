@@ -140,19 +140,53 @@ def _tuplify(x):
     return x
 
 
+def official_model_config(state_dict, config, explicit_fields: Sequence[str] = ()) -> SFPNetConfig:
+    """The SFPNet config to load an official state_dict with: its architecture inferred from its
+    keys and shapes, checked against the dataset's classes and input channels (one-line
+    :class:`CheckpointMismatch` when they differ); the experiment's runtime settings
+    (``compute_dtype``, ``drop_path_rate``) and the explicitly overridden ``--config.model.*``
+    fields on top (where those build another network, a warning says how)."""
+    from sfpnet_jax.model.official import CheckpointMismatch, dataset_mismatch, infer_config, resolve_config
+
+    inferred = infer_config(state_dict)
+    info = dataset_info(config)
+    msg = dataset_mismatch(inferred, config.dataset, info.num_classes, info.num_input_channels)
+    if msg:
+        raise CheckpointMismatch(f"{msg} (choose the --dataset it was trained on)")
+    m = config.model.to_dict() if hasattr(config.model, "to_dict") else dict(config.model)
+    overrides = {"compute_dtype": str(config.get("compute_dtype", "float32"))}
+    if "drop_path_rate" in m:
+        overrides["drop_path_rate"] = float(m["drop_path_rate"])
+    overrides.update({f: m[f] for f in explicit_fields if f in m})
+    cfg, diffs = resolve_config(inferred, overrides=overrides)
+    if diffs:
+        print("warning: --config.model overrides build another network than the checkpoint's "
+              "(inferred from its keys and shapes): " + "; ".join(diffs), file=sys.stderr)
+    return cfg
+
+
 def load_variables(*, workdir: str | None = None, checkpoint: str | None = None,
-                   official: str | None = None, config=None, step: int | None = None):
+                   official: str | None = None, config=None, step: int | None = None,
+                   explicit_model_fields: Sequence[str] = ()):
     """``(config, model_cfg, variables)`` from a training workdir (latest or ``step``), a
-    converted checkpoint folder, or an official ``.pth``/``.npz`` state_dict."""
-    from sfpnet_jax.model.official import load_converted, load_official
+    converted checkpoint folder, or an official ``.pth``/``.npz`` state_dict (whose architecture
+    is inferred from it; ``explicit_model_fields``: ``config.model`` fields the user set, which
+    win over the inferred ones)."""
+    from sfpnet_jax.model.official import (CheckpointMismatch, convert_state_dict, load_converted,
+                                           read_state_dict)
 
     if workdir and config is None:
         config = load_workdir_config(workdir)
     if config is None:
         config = load_config("synthetic")
-    model_cfg = model_config(config)
     if official:
-        return config, model_cfg, load_official(official, model_cfg)
+        sd = read_state_dict(official)
+        try:
+            model_cfg = official_model_config(sd, config, explicit_model_fields)
+            return config, model_cfg, convert_state_dict(sd, model_cfg)
+        except CheckpointMismatch as e:
+            raise e.with_prefix(f"{official}: ") from None
+    model_cfg = model_config(config)
     if checkpoint:
         cfg_path = pathlib.Path(checkpoint)
         if (cfg_path / "config.json").exists() and (cfg_path / "variables").exists():
@@ -202,5 +236,7 @@ def model_and_config_from_args(args, overrides: Sequence[str]):
     apply_overrides(config, overrides)
     if args.data_root:
         config.data_root = args.data_root
+    explicit = [o[len("--config.model."):].partition("=")[0] for o in overrides
+                if o.startswith("--config.model.")]
     return load_variables(workdir=None if args.official else args.workdir, checkpoint=args.checkpoint,
-                          official=args.official, config=config)
+                          official=args.official, config=config, explicit_model_fields=explicit)

@@ -2,10 +2,12 @@
 
     python scripts/check_parity.py --fixture ../shared/reference/official-small [--checkpoint FILE.pth]
 
-Builds the model from DIR/meta.json's config, loads DIR/state_dict.npz (or --checkpoint, e.g.
-the module.-prefixed .pth), checks DIR/operators.npz and DIR/network.npz, prints the maximum
-absolute and relative error per operator and module and the parameter count, and exits non-zero
-on any mismatch.
+Loads DIR/state_dict.npz (or --checkpoint, e.g. the module.-prefixed .pth), builds the model
+with the config inferred from that checkpoint's keys and shapes (an explicit --config FILE and/or
+--set FIELD=VALUE wins; where the config used builds another network than the checkpoint's or
+than DIR/meta.json's, that is reported), checks DIR/operators.npz and DIR/network.npz, prints the
+maximum absolute and relative error per operator and module and the parameter count, and exits
+non-zero on any mismatch.
 """
 
 from __future__ import annotations
@@ -17,6 +19,27 @@ import sys
 import jax
 
 from sfpnet_jax import parity
+from sfpnet_jax.model.config import SFPNetConfig
+from sfpnet_jax.model.official import (config_differences, config_from_json, infer_config,
+                                       parse_overrides, read_state_dict, resolve_config)
+
+
+def resolve(args) -> SFPNetConfig:
+    """The checkpoint's inferred config unless --config/--set say otherwise; differences from the
+    checkpoint and from meta.json are printed."""
+    ckpt = args.checkpoint or args.fixture / "state_dict.npz"
+    inferred = infer_config(read_state_dict(ckpt))
+    given = config_from_json(args.config) if args.config else None
+    cfg, diffs = resolve_config(inferred, given, parse_overrides(args.set or []))
+    source = "given" if given is not None or args.set else f"inferred from {ckpt.name}"
+    if diffs:
+        print("warning: the given config builds another network than the checkpoint's: "
+              + "; ".join(diffs), file=sys.stderr)
+    meta = SFPNetConfig.from_official(parity.load_meta(args.fixture)["config"])
+    vs_meta = config_differences(meta, cfg, labels=("meta.json", "used"))
+    print(f"config: {source}; " + ("same network as meta.json" if not vs_meta else
+                                   "differs from meta.json: " + "; ".join(vs_meta)))
+    return cfg
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,17 +47,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fixture", required=True, type=pathlib.Path)
     ap.add_argument("--checkpoint", type=pathlib.Path, default=None,
                     help="official state_dict (.npz or .pth); default DIR/state_dict.npz")
+    ap.add_argument("--config", type=pathlib.Path, default=None,
+                    help="JSON with the official constructor arguments (or a meta.json); default: "
+                         "inferred from the checkpoint")
+    ap.add_argument("--set", nargs="*", help="override config fields, e.g. classes=16")
     ap.add_argument("--rtol", type=float, default=1e-4, help="max error relative to the largest |value|")
     args = ap.parse_args(argv)
     jax.config.update("jax_default_matmul_precision", "highest")
     if not (args.fixture / "meta.json").exists():
         print(f"error: {args.fixture} has no meta.json (not a reference fixture folder)", file=sys.stderr)
         return 2
-    checks = [parity.check_param_count(args.fixture)]
+    cfg = resolve(args)
+    checks = [parity.check_param_count(args.fixture, cfg)]
     if (args.fixture / "operators.npz").exists():
         checks += parity.check_operators(args.fixture, args.rtol)
     if (args.fixture / "network.npz").exists():
-        checks += parity.check_network(args.fixture, args.checkpoint, args.rtol)
+        checks += parity.check_network(args.fixture, args.checkpoint, args.rtol, cfg)
     print(f"{'check':32s} {'max abs err':>12s} {'max rel err':>12s}  result")
     for c in checks:
         res = "ok" if c.ok else "MISMATCH"

@@ -118,10 +118,13 @@ def check_operators(fixture: str | pathlib.Path, rtol: float = 1e-4) -> list[Che
 
 
 def check_network(fixture: str | pathlib.Path, checkpoint: str | pathlib.Path | None = None,
-                  rtol: float = 1e-4) -> list[Check]:
-    """Whole model in eval mode: captured module outputs and logits of ``network.npz``."""
+                  rtol: float = 1e-4, cfg: SFPNetConfig | None = None) -> list[Check]:
+    """Whole model in eval mode: captured module outputs and logits of ``network.npz``.
+
+    ``cfg``: the model config (e.g. inferred from the checkpoint); None: ``meta.json``'s."""
     fixture = pathlib.Path(fixture)
-    cfg = SFPNetConfig.from_official(load_meta(fixture)["config"])
+    if cfg is None:
+        cfg = SFPNetConfig.from_official(load_meta(fixture)["config"])
     variables = load_official(checkpoint or fixture / "state_dict.npz", cfg)
     with np.load(fixture / "network.npz") as z:
         d = {k: z[k] for k in z.files}
@@ -171,9 +174,10 @@ def check_network(fixture: str | pathlib.Path, checkpoint: str | pathlib.Path | 
     return out
 
 
-def check_param_count(fixture: str | pathlib.Path) -> Check:
+def check_param_count(fixture: str | pathlib.Path, cfg: SFPNetConfig | None = None) -> Check:
+    """Trainable parameters of ``cfg`` (None: ``meta.json``'s config) against ``meta.json``'s count."""
     meta = load_meta(fixture)
-    n = count_params(SFPNetConfig.from_official(meta["config"]))
+    n = count_params(cfg if cfg is not None else SFPNetConfig.from_official(meta["config"]))
     want = int(meta["n_params"])
     return Check("n_params", abs(n - want), abs(n - want) / max(want, 1), n == want,
                  f"ours {n:,} vs official {want:,}")

@@ -15,7 +15,10 @@ def model_config(**overrides) -> ml_collections.ConfigDict:
     m = ml_collections.ConfigDict(dict(
         m=32, layers=(32, 64, 128, 256, 256), block_reps=2, focal_level=3,
         focal_r=((3, 1, 1, 1),), focal_th=((3, 1, 1, 1),), focal_h=((3, 1, 1, 1),),
-        unet_layers=(1, 2, 3, 4, 5), drop_path_rate=0.3, global_pool=True))
+        unet_layers=(1, 2, 3, 4, 5), drop_path_rate=0.3, global_pool=True,
+        # Our deviation, off as in the authors' network (whose focal_r/th/h[1:] only set a
+        # padding, so their dilation is always 1): True makes those entries real dilations.
+        focal_dilation=False))
     m.update(overrides)
     return m
 

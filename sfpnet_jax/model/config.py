@@ -26,9 +26,13 @@ class SFPNetConfig:
     m: base width; layers: channel width per U-Net level (paper: 32, 64, 128, 256, 256).
     block_reps: residual blocks per level and per decoder stage.
     focal_level: L, the number of focal levels of SFPM.
-    focal_r / focal_th / focal_h: per U-Net level ``[base kernel, dilation of focal level 1,
-      ..., level L]`` along coordinate axes 0 / 1 / 2. Focal level l (0-based) has kernel
-      ``base + 2 l`` and the given dilation along that axis.
+    focal_r / focal_th / focal_h: per U-Net level ``[base kernel, d_1, ..., d_L]`` along
+      coordinate axes 0 / 1 / 2. Focal level l (0-based) has kernel ``base + 2 l``. The authors
+      turn ``d_1..d_L`` into a padding only and never pass a dilation to ``SubMConv3d`` (whose
+      padding is ignored), so their effective dilation is always 1, and so is ours by default.
+    focal_dilation: **our deviation, off by default**: use ``d_{l+1}`` as focal level l's real
+      dilation along that axis. A checkpoint of the authors' trained with entries other than 1
+      only reproduces its outputs with this False.
     unet_layers: 1-based U-Net levels that carry an SFP block.
     drop_path_rate: level l's SFP block uses ``linspace(0, rate, 7)[l - 1]``; drop-path drops
       the branch per voxel (row of the ``[N, C]`` feature matrix), as the authors' code does.
@@ -45,6 +49,7 @@ class SFPNetConfig:
     focal_r: tuple = ((3, 1, 1, 1),)
     focal_th: tuple = ((3, 1, 1, 1),)
     focal_h: tuple = ((3, 1, 1, 1),)
+    focal_dilation: bool = False
     unet_layers: tuple[int, ...] = (1, 2, 3, 4, 5)
     drop_path_rate: float = 0.3
     global_pool: bool = True
@@ -78,10 +83,12 @@ class SFPNetConfig:
         return len(self.layers)
 
     def focal_kernels(self, level: int) -> tuple[KernelSpec, ...]:
-        """The L focal kernels of U-Net level ``level`` (0-based)."""
+        """The L focal kernels of U-Net level ``level`` (0-based): size ``base + 2 l``,
+        dilation 1 as in the authors' network (``d_{l+1}`` only with ``focal_dilation``)."""
         r, th, h = self.focal_r[level], self.focal_th[level], self.focal_h[level]
         return tuple(
-            KernelSpec((r[0] + 2 * l, th[0] + 2 * l, h[0] + 2 * l), (r[1 + l], th[1 + l], h[1 + l]))
+            KernelSpec((r[0] + 2 * l, th[0] + 2 * l, h[0] + 2 * l),
+                       (r[1 + l], th[1 + l], h[1 + l]) if self.focal_dilation else (1, 1, 1))
             for l in range(self.focal_level))
 
     def has_sfp_block(self, level: int) -> bool:
