@@ -76,7 +76,7 @@ class Voxelizer:
                      mode="random" if self.train else "mean", rng=rng,
                      point_range=self.point_range or None, max_voxels=self.voxel_max or None,
                      where=frame.path or frame.frame_id)
-        return FrameVoxels(coords=v.coords, feats=v.feats, labels=v.labels,
+        return FrameVoxels(coords=v.coords, feats=v.feats, labels=v.labels, xyz=v.xyz,
                            inverse=None if self.train else v.inverse,
                            point_labels=None if self.train else frame.labels,
                            name=frame.path or frame.frame_id)
@@ -174,8 +174,9 @@ def eval_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, vot
                  ) -> Iterator[tuple[SparseBatch, list[int]]]:
     """Evaluation batches with per-point indices; yields (batch, dataset indices of its frames).
 
-    Vote 0 without TTA is the plain (un-augmented) frame. With TTA, vote v flips by ``v % 4``
-    plus the random rotation and xy scaling (no translation), as the authors vote.
+    Vote 0 without TTA is the plain (un-augmented) frame. With TTA, vote v applies the full
+    training transform (random rotation, xy scaling and translation) with the flip fixed to
+    ``v % 4``, as the authors vote.
     """
     n = len(dataset) if not max_frames else min(len(dataset), max_frames)
     pack = packer(config, model_cfg, num_devices, True, dataset.info.ignore_label)
@@ -183,9 +184,7 @@ def eval_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, vot
     aug = None
     flip = None
     if tta:
-        a = config.augment
-        aug = Augment(rotate_z=bool(a.rotate_z), flip=True, scale_min=float(a.scale_min),
-                      scale_max=float(a.scale_max), translate_std=0.0)
+        aug = dataclasses.replace(Augment.from_config(config.augment), flip=True)
         flip = vote % 4
     src = grain.MapDataset.source(dataset)[:n]
     ds = src.random_map(FrameTransform(aug, vox, flip), seed=int(config.seed) + 7919 * vote)

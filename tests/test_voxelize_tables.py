@@ -59,7 +59,12 @@ def test_majority_label_and_clipping_and_cap():
     pts = np.array([[0.01, 0, 0], [0.02, 0, 0], [0.03, 0, 0], [5.0, 0, 0], [9.0, 9.0, 9.0]], np.float32)
     labels = np.array([4, 2, 2, 7, 1])
     v = voxelize(pts, 1.0, labels=labels, mode="mean", point_range=(-1, -1, -1, 8, 8, 8))
-    assert v.inverse[-1] == -1                     # clipped away
+    assert (v.inverse >= 0).all()                  # clamped, never dropped
+    far = v.inverse[-1]
+    np.testing.assert_array_equal(v.coords[far], [9, 9, 9])    # (8, 8, 8) - origin (-1, -1, -1)
+    np.testing.assert_allclose(v.xyz[far], [8, 8, 8])          # clamped position (embedding)
+    np.testing.assert_allclose(v.feats[far], [9, 9, 9])        # raw features
+    np.testing.assert_allclose(v.xyz[v.inverse[:4]], v.feats[v.inverse[:4]])   # inside: equal
     assert v.labels[v.inverse[0]] == 2
     capped = voxelize(pts[:4], 1.0, mode="mean", max_voxels=1, rng=np.random.default_rng(0))
     assert capped.num_voxels == 1
@@ -200,3 +205,27 @@ def test_points_follow_voxels_through_packing():
         # each point's row holds the mean of its voxel
         np.testing.assert_allclose(b.feats[rows], vox[f].feats[vox[f].inverse], rtol=1e-6)
         assert (b.levels[0].coords[rows, 0] == f).all()
+
+
+@pytest.mark.parametrize("mode", ["mean", "random"])
+def test_point_range_clamps_every_point(mode):
+    """Points outside the range share the voxel of their clamped position; features stay raw."""
+    rng = np.random.default_rng(1)
+    pts = np.concatenate([rng.uniform(-60, 60, (400, 3)), rng.uniform(0, 1, (400, 1))], 1).astype(np.float32)
+    pr = (-51.2, -51.2, -4.0, 51.2, 51.2, 2.4)
+    v = voxelize(pts, 0.5, mode=mode, point_range=pr, rng=np.random.default_rng(0))
+    assert (v.inverse >= 0).all()
+    clamped = np.clip(pts[:, :3].astype(np.float64), pr[:3], pr[3:])
+    np.testing.assert_array_equal(v.coords[v.inverse], np.floor((clamped - pr[:3]) / 0.5))
+    assert (v.xyz >= np.float32(pr[:3]) - 1e-5).all() and (v.xyz <= np.float32(pr[3:]) + 1e-5).all()
+    if mode == "mean":
+        for j in rng.choice(v.num_voxels, 20, replace=False):
+            np.testing.assert_allclose(v.xyz[j], clamped[v.inverse == j].mean(0), rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(v.feats[j], pts[v.inverse == j].mean(0), rtol=1e-5, atol=1e-5)
+    else:
+        # the kept point's raw features and its clamped position
+        for j in range(v.num_voxels):
+            members = np.flatnonzero(v.inverse == j)
+            hit = members[(pts[members] == v.feats[j]).all(1)]
+            assert len(hit) >= 1
+            np.testing.assert_allclose(v.xyz[j], clamped[hit[0]], rtol=1e-6, atol=1e-6)

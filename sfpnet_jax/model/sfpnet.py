@@ -352,7 +352,8 @@ class SFPNet(nn.Module):
     """SFPNet: per-voxel logits ``[N0, classes]`` of a :class:`SparseBatch`.
 
     ``batch.feats`` holds the point features (``cfg.input_c`` channels, xyz first); the model
-    appends the positional embedding. Dropout/drop-path use the ``'dropout'`` rng in training.
+    appends the positional embedding of ``batch.positions`` (xyz clamped to the point range, as
+    the authors embed their clipped coordinates). Dropout/drop-path use the ``'dropout'`` rng in training.
     """
 
     cfg: SFPNetConfig
@@ -367,7 +368,7 @@ class SFPNet(nn.Module):
         if feats.shape[-1] != c.input_c:
             raise ValueError(f"SFPNet: batch has {feats.shape[-1]} feature channels, config "
                              f"input_c={c.input_c}")
-        x = jnp.concatenate([feats, positional_embedding(feats[:, :3])], axis=-1)
+        x = jnp.concatenate([feats, positional_embedding(batch.positions)], axis=-1)
         x = x.astype(jnp.dtype(c.compute_dtype))
         lvl0 = batch.levels[0]
         x = SubMConv(c.m, KernelSpec.cubic(3), name="input_conv")(x, lvl0)
@@ -406,6 +407,7 @@ def dummy_batch(cfg: SFPNetConfig, capacity: int = 256, tile: int = 16) -> Spars
         levels.append(Level(coords=np.zeros((capacity, 4), np.int32), valid=np.ones(capacity, bool),
                             sample_id=np.zeros(capacity, np.int32), rulebooks=rbs, down=down))
     return SparseBatch(feats=np.zeros((capacity, cfg.input_c), np.float32), labels=None,
+                       xyz=np.zeros((capacity, 3), np.float32),
                        levels=tuple(levels), num_frames=1)
 
 

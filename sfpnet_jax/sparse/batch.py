@@ -61,6 +61,9 @@ class SparseBatch:
 
     feats:  [N0, F] float32 input features of the level-0 voxels.
     labels: [N0] int32 voxel labels (``ignore_label`` on padding), or None.
+    xyz:    [N0, 3] float32 voxel positions for the positional embedding (clamped to the
+            voxelizer's point range; ``feats[:, :3]`` when there is none), or None (then
+            ``feats[:, :3]`` is used).
     levels: one :class:`Level` per U-Net level, finest first.
     point_voxel:  [P] int32 level-0 row of every point (padding/dropped points: N0), or None.
     point_labels: [P] int32 per-point labels, or None.
@@ -71,6 +74,7 @@ class SparseBatch:
     feats: jax.Array
     labels: jax.Array | None
     levels: tuple
+    xyz: jax.Array | None = None
     point_voxel: jax.Array | None = None
     point_labels: jax.Array | None = None
     point_sample: jax.Array | None = None
@@ -79,6 +83,11 @@ class SparseBatch:
     @property
     def valid(self) -> jax.Array:
         return self.levels[0].valid
+
+    @property
+    def positions(self) -> jax.Array:
+        """[N0, 3] what the positional embedding sees: ``xyz``, else ``feats[:, :3]``."""
+        return self.feats[..., :3] if self.xyz is None else self.xyz
 
     @property
     def sample_id(self) -> jax.Array:
@@ -124,8 +133,9 @@ class CapacityPolicy:
 @dataclasses.dataclass(frozen=True)
 class FrameVoxels:
     """The host inputs of one frame: voxel coordinates ``[V, 3]`` int, features ``[V, F]``,
-    optional voxel labels ``[V]``, and optionally the per-point inverse index ``[P]`` (-1 for
-    dropped points) with per-point labels for per-point evaluation."""
+    optional voxel labels ``[V]``, and optionally the per-point inverse index ``[P]`` with
+    per-point labels for per-point evaluation, and the clamped voxel positions ``xyz`` ``[V, 3]``
+    (default ``feats[:, :3]``)."""
 
     coords: np.ndarray
     feats: np.ndarray
@@ -133,6 +143,7 @@ class FrameVoxels:
     inverse: np.ndarray | None = None
     point_labels: np.ndarray | None = None
     name: str = "frame"
+    xyz: np.ndarray | None = None
 
 
 def _pad_rulebook(rb: tables.HostRulebook, num_tiles: int, num_in: int, num_out: int,
@@ -197,7 +208,7 @@ def build_batch(
     if num_levels < 1:
         raise ValueError("build_batch: need at least one level of kernels")
 
-    coords_list, feats_list, label_list = [], [], []
+    coords_list, feats_list, xyz_list, label_list = [], [], [], []
     for b, f in enumerate(frames):
         c = np.asarray(f.coords)
         if c.ndim != 2 or c.shape[1] != 3 or c.shape[0] == 0:
@@ -208,6 +219,10 @@ def build_batch(
             raise ValueError(f"{f.name}: {c.shape[0]} voxels but labels have {np.asarray(f.labels).shape}")
         coords_list.append(np.concatenate([np.full((c.shape[0], 1), b, np.int64), c], 1))
         feats_list.append(np.asarray(f.feats, np.float32))
+        xyz = feats_list[-1][:, :3] if f.xyz is None else np.asarray(f.xyz, np.float32)
+        if xyz.shape != (c.shape[0], 3):
+            raise ValueError(f"{f.name}: {c.shape[0]} voxels but xyz has shape {xyz.shape}")
+        xyz_list.append(xyz)
         if f.labels is not None:
             label_list.append(np.asarray(f.labels, np.int32))
     coords = np.concatenate(coords_list)
@@ -223,6 +238,7 @@ def build_batch(
     rank[order] = np.arange(n0)
     coords = coords[order]
     feats = np.concatenate(feats_list)[order]
+    xyz = np.concatenate(xyz_list)[order]
     labels = np.concatenate(label_list)[order] if len(label_list) == len(frames) else None
 
     levels = []
@@ -258,6 +274,8 @@ def build_batch(
     cap0 = levels[0].capacity
     feats_p = np.zeros((cap0, feats.shape[1]), np.float32)
     feats_p[:n0] = feats
+    xyz_p = np.zeros((cap0, 3), np.float32)
+    xyz_p[:n0] = xyz
     labels_p = None
     if labels is not None:
         labels_p = np.full(cap0, ignore_label, np.int32)
@@ -271,7 +289,11 @@ def build_batch(
             if f.inverse is None:
                 raise ValueError(f"{f.name}: with_points=True needs the voxelizer's inverse index")
             inv = np.asarray(f.inverse, np.int64)
-            rows = np.where(inv >= 0, rank[np.maximum(inv, 0) + offsets[b]], cap0)
+            if (inv < 0).any():
+                # A point without a voxel would be scored as the padding row (class 0).
+                raise ValueError(f"{f.name}: {int((inv < 0).sum())} point(s) have no voxel; "
+                                 "per-point evaluation needs every point voxelized (no max_voxels crop)")
+            rows = rank[inv + offsets[b]]
             pv.append(rows)
             ps.append(np.full(inv.shape[0], b, np.int32))
             if f.point_labels is not None:
@@ -288,7 +310,7 @@ def build_batch(
         if len(pl) == len(frames):
             point_labels = np.full(pcap, ignore_label, np.int32)
             point_labels[:num_points] = np.concatenate(pl)
-    return SparseBatch(feats=feats_p, labels=labels_p, levels=tuple(levels),
+    return SparseBatch(feats=feats_p, labels=labels_p, levels=tuple(levels), xyz=xyz_p,
                        point_voxel=point_voxel, point_labels=point_labels,
                        point_sample=point_sample, num_frames=num_frames)
 
@@ -382,6 +404,7 @@ def repad(batch: SparseBatch, like: SparseBatch, ignore_label: int = 255) -> Spa
         feats=_pad_to(batch.feats, new0, 0.0),
         labels=None if batch.labels is None else _pad_to(batch.labels, new0, ignore),
         levels=tuple(levels), point_voxel=pv,
+        xyz=None if batch.xyz is None else _pad_to(batch.xyz, new0, 0.0),
         point_labels=None if batch.point_labels is None else _pad_to(batch.point_labels, like.point_labels.shape[0], ignore),
         point_sample=None if batch.point_sample is None else _pad_to(batch.point_sample, like.point_sample.shape[0], batch.num_frames),
         num_frames=batch.num_frames)

@@ -9,6 +9,10 @@ point -> voxel inverse index, in the two modes the SFPNet authors use:
   the majority label of its points.
 
 Per-point predictions are recovered as ``voxel_logits[inverse]``.
+
+With a ``point_range`` every point's xyz is **clamped** into the range for its voxel coordinate and
+for the per-voxel ``xyz`` (what the positional embedding sees), while its features stay
+unclipped, as the authors do: no point is ever dropped, so every point gets a prediction.
 """
 
 from __future__ import annotations
@@ -29,16 +33,19 @@ class VoxelizationError(UserInputError):
 class Voxels:
     """One frame after voxelization.
 
-    coords:   [V, 3] int32 integer voxel coordinates ``floor((xyz - origin) / voxel_size)``.
-    feats:    [V, F] float32 per-voxel features (all point columns, xyz included).
-    inverse:  [P] int32 voxel of every input point; -1 for points clipped away by
-              ``point_range`` or dropped by ``max_voxels``.
+    coords:   [V, 3] int32 integer voxel coordinates ``floor((clamped xyz - origin) / voxel_size)``.
+    feats:    [V, F] float32 per-voxel features (all point columns, xyz included, unclamped).
+    xyz:      [V, 3] float32 per-voxel position after clamping to ``point_range`` (equal to
+              ``feats[:, :3]`` without a range): the input of the positional embedding.
+    inverse:  [P] int32 voxel of every input point; -1 only for points dropped by
+              ``max_voxels`` (a training-time crop).
     labels:   [V] int32 per-voxel labels, or None when no labels were given.
     origin:   [3] float32, the world position of voxel (0, 0, 0)'s corner.
     """
 
     coords: np.ndarray
     feats: np.ndarray
+    xyz: np.ndarray
     inverse: np.ndarray
     labels: np.ndarray | None
     origin: np.ndarray
@@ -101,8 +108,8 @@ def voxelize(
       labels: optional [P] int labels.
       mode: "random" keeps one random point per voxel (training); "mean" averages (evaluation).
       rng: random generator for "random" mode and the ``max_voxels`` seed point.
-      point_range: optional (xmin, ymin, zmin, xmax, ymax, zmax); points outside are clipped away
-        (their inverse index is -1).
+      point_range: optional (xmin, ymin, zmin, xmax, ymax, zmax); xyz is clamped into it (for
+        the voxel grid and ``Voxels.xyz``; features keep the raw values), never dropped.
       max_voxels: optional cap (the authors' ``voxel_max``): keep the ``max_voxels`` voxels
         nearest a random seed voxel, drop the rest (their points get inverse -1).
       origin: world position of voxel (0,0,0); default ``point_range[:3]`` when given, else 0
@@ -124,14 +131,12 @@ def voxelize(
     num_points = points.shape[0]
     xyz = points[:, :3].astype(np.float64)
 
-    keep = np.ones(num_points, bool)
     if point_range is not None:
         pr = np.asarray(point_range, np.float64)
-        if pr.shape != (6,):
-            raise VoxelizationError(f"{where}: point_range must have 6 numbers, got {pr.shape}")
-        keep = ((xyz >= pr[:3]) & (xyz < pr[3:])).all(axis=1)
-        if not keep.any():
-            raise VoxelizationError(f"{where}: no point lies inside point_range {list(pr)}")
+        if pr.shape != (6,) or not (pr[3:] > pr[:3]).all():
+            raise VoxelizationError(f"{where}: point_range must be 6 numbers (xmin, ymin, zmin, "
+                                    f"xmax, ymax, zmax) with max > min, got {list(pr.reshape(-1))}")
+        xyz = np.clip(xyz, pr[:3], pr[3:])
     if origin is not None:
         org = np.asarray(origin, np.float64)
     elif point_range is not None:
@@ -139,30 +144,27 @@ def voxelize(
     else:
         org = np.zeros(3)
 
-    kept = np.flatnonzero(keep)
-    grid = np.floor((xyz[kept] - org) / vs).astype(np.int64)
-    coords, vox_of_kept = np.unique(grid, axis=0, return_inverse=True)
-    vox_of_kept = vox_of_kept.reshape(-1)
+    grid = np.floor((xyz - org) / vs).astype(np.int64)
+    coords, inverse = np.unique(grid, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
     num_vox = coords.shape[0]
 
     if mode == "random":
         # A random permutation, then the first point of each voxel in that order.
-        perm = rng.permutation(kept.shape[0])
-        first = np.full(num_vox, -1, np.int64)
+        perm = rng.permutation(num_points)
+        chosen = np.full(num_vox, -1, np.int64)
         # Reverse assignment: the last write wins, so write in reverse permutation order.
-        first[vox_of_kept[perm[::-1]]] = perm[::-1]
-        chosen = kept[first]
+        chosen[inverse[perm[::-1]]] = perm[::-1]
         feats = points[chosen].astype(np.float32)
+        vox_xyz = xyz[chosen].astype(np.float32)
         vox_labels = None if labels is None else labels[chosen].astype(np.int32)
     else:
-        counts = np.bincount(vox_of_kept, minlength=num_vox).astype(np.float64)
-        sums = np.zeros((num_vox, points.shape[1]), np.float64)
-        np.add.at(sums, vox_of_kept, points[kept].astype(np.float64))
-        feats = (sums / counts[:, None]).astype(np.float32)
-        vox_labels = None if labels is None else _majority(vox_of_kept, labels[kept], num_vox)
-
-    inverse = np.full(num_points, -1, np.int64)
-    inverse[kept] = vox_of_kept
+        counts = np.bincount(inverse, minlength=num_vox).astype(np.float64)[:, None]
+        sums = np.zeros((num_vox, points.shape[1] + 3), np.float64)
+        np.add.at(sums, inverse, np.concatenate([points.astype(np.float64), xyz], axis=1))
+        feats = (sums[:, :-3] / counts).astype(np.float32)
+        vox_xyz = (sums[:, -3:] / counts).astype(np.float32)
+        vox_labels = None if labels is None else _majority(inverse, labels, num_vox)
 
     if max_voxels is not None and num_vox > max_voxels:
         seed = int(rng.integers(num_vox))
@@ -170,11 +172,12 @@ def voxelize(
         sel = np.sort(np.argsort(d2.sum(axis=1), kind="stable")[:max_voxels])
         remap = np.full(num_vox, -1, np.int64)
         remap[sel] = np.arange(sel.shape[0])
-        coords, feats = coords[sel], feats[sel]
+        coords, feats, vox_xyz = coords[sel], feats[sel], vox_xyz[sel]
         vox_labels = None if vox_labels is None else vox_labels[sel]
         inverse = np.where(inverse >= 0, remap[np.maximum(inverse, 0)], -1)
 
     if np.abs(coords).max(initial=0) >= 2**30:
         raise VoxelizationError(f"{where}: voxel coordinates overflow int32; check voxel_size/units")
-    return Voxels(coords=coords.astype(np.int32), feats=feats, inverse=inverse.astype(np.int32),
+    return Voxels(coords=coords.astype(np.int32), feats=feats, xyz=vox_xyz,
+                  inverse=inverse.astype(np.int32),
                   labels=vox_labels, origin=org.astype(np.float32))

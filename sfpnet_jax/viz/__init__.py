@@ -96,7 +96,7 @@ def prepare_frame(points: np.ndarray, labels: np.ndarray | None, cfg: SFPNetConf
     v = voxelize(points, voxel_size, labels=labels, mode="mean", point_range=point_range or None,
                  where=name)
     fv = FrameVoxels(coords=v.coords, feats=v.feats, labels=v.labels, inverse=v.inverse,
-                     point_labels=labels, name=name)
+                     point_labels=labels, name=name, xyz=v.xyz)
     batch = build_batch([fv], cfg.kernels_per_level(), policy=policy or CapacityPolicy(),
                         tile=tile or DEFAULT_TILE, ignore_label=ignore_label, with_points=True)
     return FrameInputs(points=points, labels=labels, batch=batch,
