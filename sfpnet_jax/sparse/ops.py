@@ -25,6 +25,8 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
+from sfpnet_jax.sparse.tables import KernelSpec
+
 Impl = Literal["scan", "flat", "auto"]
 
 
@@ -109,21 +111,54 @@ def _spare_slot(rows, sentinel):
 #   dense terms that autodiff would add (and zero-pad to [K, C, D]) afterwards.
 
 
+# * Work on real pairs only. The rulebook's tiles are padded twice: every kernel offset's pairs
+#   to a whole tile, and the tile count to a capacity ladder (so shapes repeat across frames).
+#   At the deep levels (few pairs per offset, 256 channels) that padding was half or more of
+#   the slots. So the loops run over *sub-tiles* of ``_sub_tile`` rows (a tile's real pairs
+#   are a prefix, so a sub-tile is real iff its first pair is) and only over the real ones: the
+#   real sub-tiles are listed once, on device, and the loop's trip count is their number
+#   (dynamic, so shapes stay static). Products of padding rows were exact zeros sent to dropped
+#   rows, so skipping them changes nothing.
+
+
+def _sub_tile(tile: int, c: int, d: int) -> int:
+    """Rows per loop step: the tile, halved while a step keeps >= 2**22 multiply-adds (below
+    that the per-iteration overhead of the loop costs more than the padding it saves)."""
+    sub = tile
+    while sub % 2 == 0 and (sub // 2) * c * d >= 1 << 22:
+        sub //= 2
+    return sub
+
+
+def _real_subtiles(in_rows, out_rows, kernel, num_in, sub):
+    """Sub-tiles ``[T * tile / sub, sub]`` of the rulebook, the indices of the real ones first
+    (in rulebook order) and their number."""
+    t, tile = in_rows.shape
+    f = tile // sub
+    in_s = in_rows.reshape(t * f, sub)
+    out_s = out_rows.reshape(t * f, sub)
+    k_s = jnp.repeat(kernel, f, total_repeat_length=t * f)
+    real = in_s[:, 0] < num_in
+    (order,) = jnp.nonzero(real, size=t * f, fill_value=0)
+    return in_s, out_s, k_s, order.astype(jnp.int32), real.sum(dtype=jnp.int32)
+
+
 def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
     """acc0 [num_out, D] + sum over tiles of scatter(gather(x, in) @ w[k], out)."""
-    tile = in_rows.shape[1]
     dt = acc0.dtype
-    out_ext = _spare_slot(out_rows, acc0.shape[0])  # ascending within a tile (sentinel last)
-    buf0 = jnp.zeros((tile + 1, x.shape[1]), x.dtype)
+    sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
+    in_s, out_s, k_s, order, n = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub)
+    out_ext = _spare_slot(out_s, acc0.shape[0])  # ascending within a tile (sentinel last)
+    buf0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
 
-    def body(carry, t):
+    def body(t, carry):
         acc, buf = carry
-        i, o, k = t
-        buf = lax.dynamic_update_slice(buf, _gather_rows(x, i), (0, 0))
-        y = jnp.dot(buf, w[k], preferred_element_type=dt)
-        return (_scatter_add_rows(acc, o, y, sorted_rows=True), buf), None
+        j = order[t]
+        buf = lax.dynamic_update_slice(buf, _gather_rows(x, in_s[j]), (0, 0))
+        y = jnp.dot(buf, w[k_s[j]], preferred_element_type=dt)
+        return _scatter_add_rows(acc, out_ext[j], y, sorted_rows=True), buf
 
-    (acc, _), _ = lax.scan(body, (acc0, buf0), (in_rows, out_ext, kernel))
+    acc, _ = lax.fori_loop(0, n, body, (acc0, buf0))
     return acc
 
 
@@ -134,28 +169,30 @@ def _materialize(a):
 
 def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
     """Input and weight gradients of :func:`_scan_forward` in one sweep over the tiles."""
-    tile = in_rows.shape[1]
+    sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     g = g.astype(x.dtype)
-    in_ext = _spare_slot(in_rows, x.shape[0])
+    in_s, out_s, k_s, order, n = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub)
+    in_ext = _spare_slot(in_s, x.shape[0])
     dw0 = jnp.zeros(w.shape, w.dtype)
-    bx0 = jnp.zeros((tile + 1, x.shape[1]), x.dtype)
-    bg0 = jnp.zeros((tile + 1, w.shape[-1]), x.dtype)
+    bx0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
+    bg0 = jnp.zeros((sub + 1, w.shape[-1]), x.dtype)
 
-    def body(carry, t):
+    def body(t, carry):
         dx, dw, bx, bg = carry
-        i, i_ext, o, k = t
-        bg = lax.dynamic_update_slice(bg, _gather_rows(g, o), (0, 0))   # [T+1, D], last row 0
-        bx = lax.dynamic_update_slice(bx, _gather_rows(x, i), (0, 0))   # [T+1, C], last row 0
-        dxt = lax.dot_general(bg, w[k], (((1,), (1,)), ((), ())))       # g @ W[k].T  [T+1, C]
-        dx = _scatter_add_rows(dx, i_ext, dxt.astype(dx.dtype))
+        j = order[t]
+        k = k_s[j]
+        bg = lax.dynamic_update_slice(bg, _gather_rows(g, out_s[j]), (0, 0))   # [S+1, D], last row 0
+        bx = lax.dynamic_update_slice(bx, _gather_rows(x, in_s[j]), (0, 0))    # [S+1, C], last row 0
+        dxt = lax.dot_general(bg, w[k], (((1,), (1,)), ((), ())))              # g @ W[k].T  [S+1, C]
+        dx = _scatter_add_rows(dx, in_ext[j], dxt.astype(dx.dtype))
         # x.T @ g [C, D]: a dot contracting over the rows of both operands runs at half the
         # speed of a row-major [C, R] @ [R, D] on XLA:CPU; the barrier keeps the transpose from
         # being folded back into the dot's dimension numbers (a physical 128 KB copy at C=128).
         dwk = jnp.dot(_materialize(bx.T), bg)
         dw = dw.at[k].add(dwk.astype(dw.dtype))
-        return (dx, dw, bx, bg), None
+        return dx, dw, bx, bg
 
-    (dx, dw, _, _), _ = lax.scan(body, (dx0, dw0, bx0, bg0), (in_rows, in_ext, out_rows, kernel))
+    dx, dw, _, _ = lax.fori_loop(0, n, body, (dx0, dw0, bx0, bg0))
     return dx, dw
 
 
@@ -229,13 +266,19 @@ def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: in
     return fn(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel, num_out)
 
 
-def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, center: int,
+def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, spec: KernelSpec,
               bias: jax.Array | None = None, *, impl: Impl = "auto") -> jax.Array:
-    """Submanifold convolution: output rows = input rows.
+    """Submanifold convolution of kernel ``spec``: output rows = input rows.
 
-    weight: [K, C, D] (K = kernel volume, C-order kernel index); ``center`` is the kernel index
-    of the zero offset, applied as one dense matmul (the rulebook excludes it).
+    weight: [K, C, D] (K = ``spec.volume``, C-order kernel index); the zero offset
+    (``spec.center``) is applied as one dense matmul (the rulebook excludes it).
     """
+    if not isinstance(spec, KernelSpec):
+        raise TypeError(f"subm_conv: spec must be a KernelSpec, got {spec!r}")
+    if weight.shape[0] != spec.volume:
+        raise ValueError(f"subm_conv: weight {weight.shape} has {weight.shape[0]} taps, kernel "
+                         f"{spec.name} has {spec.volume}")
+    center = spec.center
     if (weight.shape[0] > 1 and rulebook.in_rows.shape[0] > 0 and _resolve(impl) == "scan"
             and x.ndim == 2 and weight.ndim == 3 and weight.shape[1] == x.shape[1]):
         out = _scan_subm(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel,
@@ -270,19 +313,6 @@ def up_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_fine: int,
 
 # --------------------------------------------------------------------------------------------
 # Normalisation and pooling
-
-
-def masked_moments(x: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Per-channel mean and biased variance over valid rows; also the valid count.
-
-    Two-pass (centred) variance for float32 accuracy. Under ``jax.sharding`` the sums are global
-    over all devices, so statistics are those of the whole batch.
-    """
-    m = valid.astype(x.dtype)[:, None]
-    count = jnp.maximum(m.sum(), 1.0)
-    mean = (x * m).sum(axis=0) / count
-    var = (jnp.square(x - mean) * m).sum(axis=0) / count
-    return mean, var, count
 
 
 def batch_norm(x: jax.Array, mean: jax.Array, var: jax.Array, scale: jax.Array | None,
