@@ -139,3 +139,19 @@ def test_bfloat16_logits() -> None:
     ref, _ = _np_focal(np.asarray(jnp.asarray(logits, jnp.bfloat16), np.float32),
                        labels, 2.0, IGNORE, valid=valid)
     np.testing.assert_allclose(float(loss), ref, rtol=1e-4)
+
+
+def test_label_counts_and_frequency_weights():
+    from sfpnet_jax.train.losses import frequency_class_weights, label_counts
+
+    labels = [np.array([0, 0, 0, 0, 1, 255, 7]), None, np.array([1, 2, 2, 2, 0])]
+    counts = label_counts(labels, num_classes=4, ignore_label=255)
+    np.testing.assert_array_equal(counts, [5, 2, 3, 0])          # 255 and out-of-range 7 dropped
+    w = frequency_class_weights(counts, power=0.5)
+    np.testing.assert_allclose(w[:3], np.sqrt(5 / np.array([5, 2, 3])), rtol=1e-6)
+    assert w[3] == w.max()                                        # absent class: largest weight
+    np.testing.assert_allclose(frequency_class_weights(counts, power=1.0)[:3], 5 / np.array([5, 2, 3]),
+                               rtol=1e-6)
+    np.testing.assert_array_equal(frequency_class_weights(counts, power=0.0), 1.0)
+    with pytest.raises(ValueError):
+        frequency_class_weights(np.array([1, -1]))

@@ -7,10 +7,13 @@ explicit ``valid`` mask (padding rows of the sparse engine).
 
 from __future__ import annotations
 
+from typing import Iterable
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["softmax_focal_loss", "focal_loss_terms"]
+__all__ = ["softmax_focal_loss", "focal_loss_terms", "label_counts", "frequency_class_weights"]
 
 
 def focal_loss_terms(
@@ -118,3 +121,53 @@ def softmax_focal_loss(
     positive = denominator > 0
     loss = jnp.where(positive, numerator / jnp.where(positive, denominator, 1.0), 0.0)
     return loss.astype(jnp.float32), num_valid
+
+
+def label_counts(labels: Iterable[np.ndarray | None], num_classes: int, ignore_label: int) -> np.ndarray:
+    """``[K]`` int64 number of points per class over ``labels`` (host; ignored and
+    out-of-range labels are not counted; ``None`` entries, e.g. test frames, are skipped)."""
+    counts = np.zeros(num_classes, np.int64)
+    for lab in labels:
+        if lab is None:
+            continue
+        lab = np.asarray(lab).reshape(-1)
+        lab = lab[(lab != ignore_label) & (lab >= 0) & (lab < num_classes)]
+        counts += np.bincount(lab.astype(np.int64), minlength=num_classes)
+    return counts
+
+
+def frequency_class_weights(counts: np.ndarray, power: float = 0.5) -> np.ndarray:
+    """Per-class weights ``w_c = (n_c / max_c n_c) ** -power``, the usual inverse-frequency
+    family (``power`` 0.5: inverse square root, 1: inverse frequency, 0: uniform).
+
+    Classes with no points get the largest weight of the present ones (they cannot affect the
+    loss of this data, and a later split may contain them). The focal loss normalises by
+    ``sum_i w_{y_i}``, so only the ratios matter.
+    """
+    counts = np.asarray(counts, np.float64)
+    if counts.ndim != 1 or (counts < 0).any():
+        raise ValueError(f"counts must be a non-negative [K] vector, got {counts}")
+    if power < 0:
+        raise ValueError(f"power must be >= 0, got {power}")
+    present = counts > 0
+    if not present.any():
+        return np.ones(counts.shape, np.float32)
+    w = np.ones_like(counts)
+    w[present] = (counts[present] / counts.max()) ** -power
+    w[~present] = w[present].max()
+    return w.astype(np.float32)
+
+
+def with_frequency_weights(loss_cfg, dataset):
+    """``loss_cfg`` with ``class_weights`` filled from the label frequencies of ``dataset``
+    when ``loss_cfg.class_weight_power`` > 0 and no explicit weights are given (one pass over
+    the split's labels on the host); otherwise ``loss_cfg`` unchanged."""
+    power = float(loss_cfg.get("class_weight_power", 0.0))
+    if power <= 0 or len(loss_cfg.class_weights):
+        return loss_cfg
+    info = dataset.info
+    counts = label_counts((dataset[i].labels for i in range(len(dataset))), info.num_classes,
+                          info.ignore_label)
+    out = loss_cfg.copy_and_resolve_references()
+    out.class_weights = tuple(float(w) for w in frequency_class_weights(counts, power))
+    return out
