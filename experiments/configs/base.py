@@ -41,7 +41,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.optimizer = ml_collections.ConfigDict(dict(
         lr=8e-4, weight_decay=0.01, power=0.9, warmup_steps=0, clip_grad_norm=0.0, b1=0.9, b2=0.999,
         eps=1e-8, total_steps=0))
-    c.loss = ml_collections.ConfigDict(dict(gamma=2.0, class_weights=()))
+    # class_weight_power > 0 and no explicit class_weights: w_c = (n_c / max n)^-power from the
+    # train split's label counts (0.5: inverse square root of the frequency); 0: unweighted.
+    c.loss = ml_collections.ConfigDict(dict(gamma=2.0, class_weights=(), class_weight_power=0.0))
     c.augment = ml_collections.ConfigDict(dict(
         rotate_z=True, flip=True, scale_min=0.95, scale_max=1.05, translate_std=0.1))
     c.compute_dtype = "float32"          # or "bfloat16" (matmuls and activations; params stay fp32)
