@@ -167,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         common.die(f"unknown variant(s) {unknown}; choose from {sorted(variants.BY_NAME)}")
     if args.seeds < 1:
         common.die("--seeds must be >= 1")
-    from experiments.train import enable_compilation_cache, make_mesh
+    from experiments.train import enable_compilation_cache
+    from sfpnet_jax.train.parallel import make_mesh
 
     enable_compilation_cache()
     run_ablation(config, args.workdir or f"runs/ablate_{config.dataset}", seeds=args.seeds, names=names,

@@ -34,7 +34,8 @@ def predict_frames(config, model_cfg, variables, dataset, *, votes: int = 1, max
     """
     from sfpnet_jax.sparse.batch import ShapeStabilizer
 
-    from experiments.train import make_eval_step, make_mesh, shard_batch
+    from sfpnet_jax.train.parallel import make_mesh, shard_batch
+    from sfpnet_jax.train.step import make_eval_step
 
     mesh = mesh or make_mesh()
     ndev = mesh.devices.size

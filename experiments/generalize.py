@@ -81,7 +81,7 @@ def plot(mats: dict, patterns, path: pathlib.Path, title: str) -> None:
 
 def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, quiet: bool = False,
                    mesh=None) -> dict:
-    from experiments.train import make_mesh
+    from sfpnet_jax.train.parallel import make_mesh
 
     workdir = pathlib.Path(workdir)
     common.save_config(workdir, config)

@@ -15,177 +15,23 @@ import io
 import pathlib
 import sys
 import time
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-from flax import struct
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
 
 from experiments import common, input_pipeline
-from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.model.sfpnet import SFPNet, Switches, dummy_batch
+from sfpnet_jax.model.sfpnet import Switches
 from sfpnet_jax.sparse.batch import ShapeStabilizer
 from sfpnet_jax.train import CheckpointManager, MetricWriter, ProgressBar, make_optimizer, summary
-from sfpnet_jax.train.losses import focal_loss_terms
-
-AXIS = "data"
+from sfpnet_jax.train.losses import with_frequency_weights
+from sfpnet_jax.train.parallel import fetch, make_mesh, replicate, shard_batch
+from sfpnet_jax.train.state import create_train_state
+from sfpnet_jax.train.step import create_model, make_train_step
 
 
 class NonFiniteLoss(RuntimeError):
     """Training produced a NaN/inf loss or gradient."""
-
-
-@struct.dataclass
-class TrainState:
-    """Everything that changes during training (a pytree)."""
-
-    step: jax.Array
-    params: Any
-    batch_stats: Any
-    opt_state: Any
-
-
-# ----------------------------------------------------------------------------------------------
-# Model, optimizer, state
-
-
-def create_model(model_cfg: SFPNetConfig) -> SFPNet:
-    """The training model: BatchNorm statistics are reduced over the device axis."""
-    return SFPNet(model_cfg.replace(bn_axis_name=AXIS))
-
-
-def init_variables(model_cfg: SFPNetConfig, seed: int) -> dict:
-    """Initial parameters and BatchNorm statistics (shape-independent of the data)."""
-    model = SFPNet(model_cfg)
-    return jax.jit(model.init)(jax.random.PRNGKey(seed), dummy_batch(model_cfg))
-
-
-def create_train_state(model_cfg: SFPNetConfig, optimizer: optax.GradientTransformation,
-                       seed: int) -> TrainState:
-    variables = init_variables(model_cfg, seed)
-    params = variables["params"]
-    return TrainState(step=jnp.asarray(0, jnp.int32), params=params,
-                      batch_stats=variables["batch_stats"], opt_state=optimizer.init(params))
-
-
-def make_mesh(num_devices: int | None = None) -> Mesh:
-    devices = jax.devices()[: num_devices or jax.device_count()]
-    return Mesh(np.asarray(devices), (AXIS,))
-
-
-# ----------------------------------------------------------------------------------------------
-# The training step
-
-
-def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, schedule, loss_cfg,
-                    ignore_label: int, mesh: Mesh, vmapped: bool = False):
-    """``train_step(state, batch, rng, switches) -> (state, metrics)``, jit-compiled.
-
-    ``batch`` carries a leading device axis (sharded over the mesh); the state is replicated.
-    With ``vmapped=True`` the state, switches and metrics carry a leading variant axis and all
-    variants train side by side on the same batches (one compiled program).
-    Non-finite loss or gradients leave the state unchanged and report ``finite=0``.
-    """
-    class_weights = (jnp.asarray(loss_cfg.class_weights, jnp.float32)
-                     if len(loss_cfg.class_weights) else None)
-    gamma = float(loss_cfg.gamma)
-
-    def device_step(state: TrainState, batch, rng, switches):
-        rng = jax.random.fold_in(jax.random.fold_in(rng, state.step), jax.lax.axis_index(AXIS))
-
-        def terms(params):
-            logits, new_vars = model.apply({"params": params, "batch_stats": state.batch_stats}, batch,
-                                           switches, train=True, rngs={"dropout": rng},
-                                           mutable=["batch_stats"])
-            num, den, n = focal_loss_terms(logits, batch.labels, gamma=gamma, ignore_label=ignore_label,
-                                           class_weights=class_weights, valid=batch.valid)
-            return num, (den, n, logits, new_vars["batch_stats"])
-
-        # The exact global mean: this device's numerator over the psum of all denominators
-        # (which do not depend on the parameters); gradients are then summed over devices.
-        def global_loss(params):
-            num, aux = terms(params)
-            den_all = jnp.maximum(jax.lax.psum(aux[0], AXIS), jnp.finfo(jnp.float32).tiny)
-            return num / den_all, aux
-
-        (loss_local, (den, n, logits, new_stats)), grads = jax.value_and_grad(global_loss, has_aux=True)(state.params)
-        grads = jax.lax.psum(grads, AXIS)
-        loss = jax.lax.psum(loss_local, AXIS)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        grad_norm = optax.tree.norm(grads)
-        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
-        new_state = TrainState(step=state.step + 1, params=keep(params, state.params),
-                               batch_stats=keep(new_stats, state.batch_stats),
-                               opt_state=keep(opt_state, state.opt_state))
-        pred = jnp.argmax(logits, -1)
-        hit = ((pred == batch.labels) & batch.valid & (batch.labels != ignore_label)).sum()
-        counted = jax.lax.psum(n, AXIS)
-        metrics = {"loss": loss, "grad_norm": grad_norm, "finite": finite.astype(jnp.float32),
-                   "lr": schedule(state.step), "voxels": counted.astype(jnp.float32),
-                   "train_acc": jax.lax.psum(hit, AXIS) / jnp.maximum(counted, 1)}
-        return new_state, metrics
-
-    def sharded(state, batch, rng, switches):
-        batch = jax.tree_util.tree_map(lambda x: x[0], batch)   # this device's [1, ...] slice
-        if vmapped:
-            return jax.vmap(device_step, in_axes=(0, None, None, 0))(state, batch, rng, switches)
-        return device_step(state, batch, rng, switches)
-
-    step = jax.shard_map(sharded, mesh=mesh, in_specs=(P(), P(AXIS), P(), P()),
-                         out_specs=(P(), P()), check_vma=False)
-    return jax.jit(step, donate_argnums=(0,))
-
-
-def make_eval_step(model: SFPNet, mesh: Mesh, vmapped: bool = False):
-    """``eval_step(variables, batch, switches) -> point probabilities [D, (V,) P, K]``."""
-
-    def device_eval(variables, batch, switches):
-        logits = model.apply(variables, batch, switches, train=False)
-        probs = jax.nn.softmax(logits.astype(jnp.float32), -1)
-        return jnp.take(probs, batch.point_voxel, axis=0, mode="fill", fill_value=0.0)
-
-    def sharded(variables, batch, switches):
-        batch = jax.tree_util.tree_map(lambda x: x[0], batch)
-        if vmapped:
-            out = jax.vmap(device_eval, in_axes=(0, None, 0))(variables, batch, switches)
-        else:
-            out = device_eval(variables, batch, switches)
-        return out[None]
-
-    step = jax.shard_map(sharded, mesh=mesh, in_specs=(P(), P(AXIS), P()), out_specs=P(AXIS),
-                         check_vma=False)
-    return jax.jit(step)
-
-
-def _global_array(x, sharding):
-    x = np.asarray(x)
-    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-
-def shard_batch(batch, mesh: Mesh):
-    """Host batch with a leading device axis -> a global array sharded over the mesh. Every
-    process holds the same global batch (the pipeline is deterministic) and contributes the
-    shards of its own devices, so this works on one host and across hosts."""
-    sharding = NamedSharding(mesh, P(AXIS))
-    return jax.tree_util.tree_map(lambda x: _global_array(x, sharding), batch)
-
-
-def replicate(tree, mesh: Mesh):
-    """Host pytree -> arrays replicated on every device of the mesh (single or multi-host)."""
-    sharding = NamedSharding(mesh, P())
-    return jax.tree_util.tree_map(lambda x: _global_array(x, sharding), tree)
-
-
-def fetch(tree):
-    """Replicated device arrays -> NumPy (reads this process's copy; works multi-host)."""
-    return jax.tree_util.tree_map(lambda x: np.asarray(x.addressable_data(0)) if isinstance(x, jax.Array)
-                                  else np.asarray(x), tree)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -238,7 +84,8 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, num_devices: int 
     start = int(state.step)
     writer = MetricWriter(str(workdir), resume_step=start)
 
-    train_step = make_train_step(model, optimizer, schedule, config.loss, info.ignore_label, mesh)
+    loss_cfg = with_frequency_weights(config.loss, train_ds)
+    train_step = make_train_step(model, optimizer, schedule, loss_cfg, info.ignore_label, mesh)
     switches = Switches.full(model_cfg.focal_level)
     rng = jax.random.PRNGKey(int(config.seed) + 1)
     state = replicate(fetch(state), mesh)

@@ -2,7 +2,7 @@
 
 The paper's ablations (fewer focal levels, no global pooling, no SFP blocks) only change
 :class:`~sfpnet_jax.model.sfpnet.Switches`, which are data. So every (variant, seed) entry is
-one slice of a stacked :class:`~experiments.train.TrainState` (params, BatchNorm statistics,
+one slice of a stacked :class:`~sfpnet_jax.train.state.TrainState` (params, BatchNorm statistics,
 optimizer state) and of stacked switches; ``make_train_step(..., vmapped=True)`` runs them all
 on the same input batches, and ``predict_frames(..., vmapped=True)`` evaluates them all at once.
 
@@ -29,12 +29,14 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from experiments import common, input_pipeline
-from experiments.train import TrainState, create_model, make_mesh, make_train_step, shard_batch
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches, dummy_batch
 from sfpnet_jax.sparse.batch import ShapeStabilizer
 from sfpnet_jax.train import CheckpointManager, MetricWriter, ProgressBar, make_optimizer
 from sfpnet_jax.train.metrics import confusion_matrix_np, segmentation_metrics
+from sfpnet_jax.train.parallel import make_mesh, shard_batch
+from sfpnet_jax.train.state import TrainState
+from sfpnet_jax.train.step import create_model, make_train_step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,7 +108,7 @@ def stacked_switches(entries: Sequence[Entry], focal_level: int) -> Switches:
 
 def init_stacked_variables(model_cfg: SFPNetConfig, seeds: Sequence[int]) -> dict:
     """``model.init`` for every seed in one compiled (vmapped) program; slice i equals
-    ``experiments.train.init_variables(model_cfg, seeds[i])``."""
+    ``sfpnet_jax.train.state.init_variables(model_cfg, seeds[i])``."""
     model = SFPNet(model_cfg)
     dummy = dummy_batch(model_cfg)
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])

@@ -62,7 +62,7 @@ def child(mode: str, steps: int, seeds: int, model: str) -> dict:
     from jax.sharding import PartitionSpec as P
 
     from experiments import common, input_pipeline, variants
-    from experiments.train import make_mesh, shard_batch
+    from sfpnet_jax.train.parallel import make_mesh, shard_batch
     from sfpnet_jax.sparse.batch import ShapeStabilizer
 
     config = bench_config(model)

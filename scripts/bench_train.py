@@ -30,10 +30,13 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     import jax
     import numpy as np
 
-    from experiments import common, input_pipeline, train
+    from experiments import common, input_pipeline
     from sfpnet_jax.data import simulate_frame
     from sfpnet_jax.model.sfpnet import Switches, count_params
     from sfpnet_jax.train import make_optimizer
+    from sfpnet_jax.train.parallel import make_mesh, shard_batch
+    from sfpnet_jax.train.state import create_train_state
+    from sfpnet_jax.train.step import create_model, make_train_step
 
     config = common.load_config("synthetic")
     if which == "paper":
@@ -56,11 +59,11 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     opt_cfg.total_steps = 1000
     opt_cfg.clip_grad_norm = None
     optimizer, schedule = make_optimizer(opt_cfg)
-    mesh = train.make_mesh(1)
-    model = train.create_model(model_cfg)
-    state = train.create_train_state(model_cfg, optimizer, 0)
-    step = train.make_train_step(model, optimizer, schedule, config.loss, info.ignore_label, mesh)
-    dev = train.shard_batch(host, mesh)
+    mesh = make_mesh(1)
+    model = create_model(model_cfg)
+    state = create_train_state(model_cfg, optimizer, 0)
+    step = make_train_step(model, optimizer, schedule, config.loss, info.ignore_label, mesh)
+    dev = shard_batch(host, mesh)
     key = jax.random.PRNGKey(0)
     sw = Switches.full(model_cfg.focal_level)
     t0 = time.perf_counter()

@@ -14,7 +14,8 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from experiments import common, input_pipeline, variants
-from experiments.train import create_train_state, make_mesh, shard_batch
+from sfpnet_jax.train.parallel import make_mesh, shard_batch
+from sfpnet_jax.train.state import create_train_state
 from sfpnet_jax.sparse.batch import ShapeStabilizer
 
 STEPS = 3

@@ -25,9 +25,10 @@ import numpy as np
 from jax.sharding import Mesh
 sys.path.insert(0, {repo!r})
 from tests.test_train import tiny_config
-from experiments import common, input_pipeline, train
+from experiments import common, input_pipeline
 from sfpnet_jax.model.sfpnet import Switches
 from sfpnet_jax.train import make_optimizer
+from sfpnet_jax.train import parallel, state as train_state, step as train_step
 
 cfg = tiny_config(cache)
 info = common.dataset_info(cfg)
@@ -40,19 +41,19 @@ optimizer, schedule = make_optimizer(opt_cfg)
 
 def run(mesh):
     ndev = mesh.devices.size
-    model = train.create_model(mcfg)
-    state = train.replicate(train.fetch(train.create_train_state(mcfg, optimizer, 0)), mesh)
-    step = train.make_train_step(model, optimizer, schedule, cfg.loss, info.ignore_label, mesh)
+    model = train_step.create_model(mcfg)
+    state = parallel.replicate(parallel.fetch(train_state.create_train_state(mcfg, optimizer, 0)), mesh)
+    step = train_step.make_train_step(model, optimizer, schedule, cfg.loss, info.ignore_label, mesh)
     batch = next(input_pipeline.train_batches(ds, cfg, mcfg, ndev, 0))
-    state, metrics = step(state, train.shard_batch(batch, mesh), jax.random.PRNGKey(0), Switches.full(3))
-    m = train.fetch(metrics)
-    leaves = [np.ravel(x) for x in jax.tree_util.tree_leaves(train.fetch(state.params))]
+    state, metrics = step(state, parallel.shard_batch(batch, mesh), jax.random.PRNGKey(0), Switches.full(3))
+    m = parallel.fetch(metrics)
+    leaves = [np.ravel(x) for x in jax.tree_util.tree_leaves(parallel.fetch(state.params))]
     return float(m["loss"]), np.concatenate(leaves)
 
-loss2, p2 = run(train.make_mesh())                      # both processes' devices
+loss2, p2 = run(parallel.make_mesh())                      # both processes' devices
 res = dict(processes=jax.process_count(), devices=jax.device_count(), loss2=loss2)
 if pid == 0:
-    loss1, p1 = run(Mesh(np.asarray(jax.local_devices()[:1]), (train.AXIS,)))   # one device, same global batch
+    loss1, p1 = run(Mesh(np.asarray(jax.local_devices()[:1]), (parallel.AXIS,)))   # one device, same global batch
     res.update(loss1=loss1, max_param_diff=float(np.abs(p1 - p2).max()), param_scale=float(np.abs(p1).max()))
 json.dump(res, open(out, "w"))
 """

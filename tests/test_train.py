@@ -79,9 +79,10 @@ import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_default_matmul_precision", "highest")
 sys.path.insert(0, {repo!r})
 from tests.test_train import tiny_config
-from experiments import common, input_pipeline, train
+from experiments import common, input_pipeline
 from sfpnet_jax.model.sfpnet import Switches
 from sfpnet_jax.train import make_optimizer
+from sfpnet_jax.train import parallel, state as train_state, step as train_step
 
 cfg = tiny_config({cache!r})
 info = common.dataset_info(cfg)
@@ -93,13 +94,13 @@ opt_cfg.clip_grad_norm = None
 optimizer, schedule = make_optimizer(opt_cfg)
 out = {{}}
 for ndev in (1, 2):
-    mesh = train.make_mesh(ndev)
-    model = train.create_model(mcfg)
-    state = train.create_train_state(mcfg, optimizer, 0)
-    step = train.make_train_step(model, optimizer, schedule, cfg.loss, info.ignore_label, mesh)
+    mesh = parallel.make_mesh(ndev)
+    model = train_step.create_model(mcfg)
+    state = train_state.create_train_state(mcfg, optimizer, 0)
+    step = train_step.make_train_step(model, optimizer, schedule, cfg.loss, info.ignore_label, mesh)
     batch = next(input_pipeline.train_batches(ds, cfg, mcfg, ndev, 0))
-    state, metrics = step(state, train.shard_batch(batch, mesh), jax.random.PRNGKey(0), Switches.full(3))
-    state, metrics = step(state, train.shard_batch(batch, mesh), jax.random.PRNGKey(0), Switches.full(3))
+    state, metrics = step(state, parallel.shard_batch(batch, mesh), jax.random.PRNGKey(0), Switches.full(3))
+    state, metrics = step(state, parallel.shard_batch(batch, mesh), jax.random.PRNGKey(0), Switches.full(3))
     leaves = [np.asarray(x).ravel() for x in jax.tree_util.tree_leaves((state.params, state.batch_stats))]
     out[ndev] = dict(loss=float(metrics["loss"]), params=np.concatenate(leaves).tolist()[:5000],
                      devices=int(mesh.devices.size))
@@ -163,7 +164,7 @@ def test_evaluate_with_tta_probabilities(cache):
     cfg = tiny_config(cache)
     info = common.dataset_info(cfg)
     mcfg = common.model_config(cfg, info)
-    variables = train.init_variables(mcfg, 0)
+    variables = train_state.init_variables(mcfg, 0)
     ds = common.make_dataset(cfg, "val")
     got = list(predict_frames(cfg, mcfg, variables, ds, votes=2, max_frames=1))
     assert len(got) == 1

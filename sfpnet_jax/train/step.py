@@ -1,0 +1,158 @@
+"""The jit-compiled, data-parallel training and evaluation steps.
+
+``train_step = make_train_step(...)`` is what the training loop runs. Its per-device loss and
+gradient computation is :func:`make_loss_and_grads`'s function, which ``train_step`` calls and
+:func:`make_grad_step` exposes on its own (so a check, e.g. the training-mode parity check of
+:mod:`sfpnet_jax.parity`, runs exactly the code of the loop's step, minus the optimizer).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
+
+from sfpnet_jax.model.config import SFPNetConfig
+from sfpnet_jax.model.sfpnet import SFPNet
+from sfpnet_jax.train.losses import focal_loss_terms
+from sfpnet_jax.train.parallel import AXIS
+from sfpnet_jax.train.state import TrainState
+
+__all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_step", "make_train_step",
+           "make_eval_step"]
+
+
+def create_model(model_cfg: SFPNetConfig) -> SFPNet:
+    """The training model: BatchNorm statistics are reduced over the device axis."""
+    return SFPNet(model_cfg.replace(bn_axis_name=AXIS))
+
+
+class LossAndGrads(NamedTuple):
+    """What one training forward/backward computes (per device, inside ``shard_map``)."""
+
+    loss: jax.Array        # the global mean loss (over all devices' included rows)
+    grads: Any             # its gradient w.r.t. the parameters, summed over devices
+    logits: jax.Array      # this device's training-mode voxel logits [N, K]
+    batch_stats: Any       # BatchNorm running statistics after this forward
+    counted: jax.Array     # included rows over all devices
+
+
+def make_loss_and_grads(model: SFPNet, loss_cfg: Any, ignore_label: int
+                        ) -> Callable[[TrainState, Any, jax.Array, Any], LossAndGrads]:
+    """``loss_and_grads(state, batch, rng, switches) -> LossAndGrads`` for one device's batch,
+    to be called inside ``shard_map`` over :data:`AXIS` (the loss and gradients are reduced
+    over it). ``loss_cfg`` has ``gamma`` (focal loss; 0 = cross-entropy) and ``class_weights``
+    (empty: none). The dropout/drop-path key is ``rng`` folded with the step and device index.
+    """
+    class_weights = (jnp.asarray(loss_cfg.class_weights, jnp.float32)
+                     if len(loss_cfg.class_weights) else None)
+    gamma = float(loss_cfg.gamma)
+
+    def loss_and_grads(state: TrainState, batch, rng: jax.Array, switches) -> LossAndGrads:
+        rng = jax.random.fold_in(jax.random.fold_in(rng, state.step), jax.lax.axis_index(AXIS))
+
+        def terms(params):
+            logits, new_vars = model.apply({"params": params, "batch_stats": state.batch_stats}, batch,
+                                           switches, train=True, rngs={"dropout": rng},
+                                           mutable=["batch_stats"])
+            num, den, n = focal_loss_terms(logits, batch.labels, gamma=gamma, ignore_label=ignore_label,
+                                           class_weights=class_weights, valid=batch.valid)
+            return num, (den, n, logits, new_vars["batch_stats"])
+
+        # The exact global mean: this device's numerator over the psum of all denominators
+        # (which do not depend on the parameters); gradients are then summed over devices.
+        def global_loss(params):
+            num, aux = terms(params)
+            den_all = jnp.maximum(jax.lax.psum(aux[0], AXIS), jnp.finfo(jnp.float32).tiny)
+            return num / den_all, aux
+
+        (loss_local, (_, n, logits, new_stats)), grads = jax.value_and_grad(global_loss, has_aux=True)(state.params)
+        grads = jax.lax.psum(grads, AXIS)
+        loss = jax.lax.psum(loss_local, AXIS)
+        return LossAndGrads(loss=loss, grads=grads, logits=logits, batch_stats=new_stats,
+                            counted=jax.lax.psum(n, AXIS))
+
+    return loss_and_grads
+
+
+def make_grad_step(model: SFPNet, loss_cfg: Any, ignore_label: int, mesh: Mesh):
+    """``grad_step(state, batch, rng, switches) -> LossAndGrads``, jit-compiled: the loss and
+    gradient part of :func:`make_train_step`'s step (same function), without the update.
+    ``logits`` come back with a leading device axis ``[D, N, K]``; the rest is replicated."""
+    loss_and_grads = make_loss_and_grads(model, loss_cfg, ignore_label)
+
+    def sharded(state, batch, rng, switches):
+        batch = jax.tree_util.tree_map(lambda x: x[0], batch)
+        out = loss_and_grads(state, batch, rng, switches)
+        return out._replace(logits=out.logits[None])
+
+    specs = LossAndGrads(loss=P(), grads=P(), logits=P(AXIS), batch_stats=P(), counted=P())
+    step = jax.shard_map(sharded, mesh=mesh, in_specs=(P(), P(AXIS), P(), P()), out_specs=specs,
+                         check_vma=False)
+    return jax.jit(step)
+
+
+def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, schedule, loss_cfg,
+                    ignore_label: int, mesh: Mesh, vmapped: bool = False):
+    """``train_step(state, batch, rng, switches) -> (state, metrics)``, jit-compiled.
+
+    ``batch`` carries a leading device axis (sharded over the mesh); the state is replicated.
+    With ``vmapped=True`` the state, switches and metrics carry a leading variant axis and all
+    variants train side by side on the same batches (one compiled program).
+    Non-finite loss or gradients leave the state unchanged and report ``finite=0``.
+    """
+    loss_and_grads = make_loss_and_grads(model, loss_cfg, ignore_label)
+
+    def device_step(state: TrainState, batch, rng, switches):
+        out = loss_and_grads(state, batch, rng, switches)
+        loss, grads, logits = out.loss, out.grads, out.logits
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        grad_norm = optax.tree.norm(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
+        new_state = TrainState(step=state.step + 1, params=keep(params, state.params),
+                               batch_stats=keep(out.batch_stats, state.batch_stats),
+                               opt_state=keep(opt_state, state.opt_state))
+        pred = jnp.argmax(logits, -1)
+        hit = ((pred == batch.labels) & batch.valid & (batch.labels != ignore_label)).sum()
+        counted = out.counted
+        metrics = {"loss": loss, "grad_norm": grad_norm, "finite": finite.astype(jnp.float32),
+                   "lr": schedule(state.step), "voxels": counted.astype(jnp.float32),
+                   "train_acc": jax.lax.psum(hit, AXIS) / jnp.maximum(counted, 1)}
+        return new_state, metrics
+
+    def sharded(state, batch, rng, switches):
+        batch = jax.tree_util.tree_map(lambda x: x[0], batch)   # this device's [1, ...] slice
+        if vmapped:
+            return jax.vmap(device_step, in_axes=(0, None, None, 0))(state, batch, rng, switches)
+        return device_step(state, batch, rng, switches)
+
+    step = jax.shard_map(sharded, mesh=mesh, in_specs=(P(), P(AXIS), P(), P()),
+                         out_specs=(P(), P()), check_vma=False)
+    return jax.jit(step, donate_argnums=(0,))
+
+
+def make_eval_step(model: SFPNet, mesh: Mesh, vmapped: bool = False):
+    """``eval_step(variables, batch, switches) -> point probabilities [D, (V,) P, K]``."""
+
+    def device_eval(variables, batch, switches):
+        logits = model.apply(variables, batch, switches, train=False)
+        probs = jax.nn.softmax(logits.astype(jnp.float32), -1)
+        return jnp.take(probs, batch.point_voxel, axis=0, mode="fill", fill_value=0.0)
+
+    def sharded(variables, batch, switches):
+        batch = jax.tree_util.tree_map(lambda x: x[0], batch)
+        if vmapped:
+            out = jax.vmap(device_eval, in_axes=(0, None, 0))(variables, batch, switches)
+        else:
+            out = device_eval(variables, batch, switches)
+        return out[None]
+
+    step = jax.shard_map(sharded, mesh=mesh, in_specs=(P(), P(AXIS), P()), out_specs=P(AXIS),
+                         check_vma=False)
+    return jax.jit(step)
