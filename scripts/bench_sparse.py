@@ -285,13 +285,13 @@ def main(argv=None):
             g = jnp.asarray(rng.standard_normal((n, c), np.float32))
 
             @jax.jit
-            def fwd_bwd(x, w, g, rb=rb, center=spec.center):
-                y, vjp = jax.vjp(lambda x, w: ops.subm_conv(x, w, rb, center, impl=args.impl), x, w)
+            def fwd_bwd(x, w, g, rb=rb, spec=spec):
+                y, vjp = jax.vjp(lambda x, w: ops.subm_conv(x, w, rb, spec, impl=args.impl), x, w)
                 dx, dw = vjp(g)
                 return y, dx, dw
 
-            fwd = jax.jit(lambda x, w, rb=rb, center=spec.center:
-                          ops.subm_conv(x, w, rb, center, impl=args.impl))
+            fwd = jax.jit(lambda x, w, rb=rb, spec=spec:
+                          ops.subm_conv(x, w, rb, spec, impl=args.impl))
             ms, _ = _median_ms(lambda: jax.block_until_ready(fwd_bwd(x, w, g)), repeats)
             ms_fwd, _ = _median_ms(lambda: fwd(x, w).block_until_ready(), repeats)
             gflops = 3 * 2 * pairs * c * c / (ms * 1e-3) / 1e9

@@ -99,7 +99,7 @@ def check_operators(fixture: str | pathlib.Path, rtol: float = 1e-4) -> list[Che
             spec = KernelSpec(tuple(size))
             hrb = tables.subm_rulebook(tables.neighbor_table(coords, spec), spec)
             rb = ops.Rulebook(*map(jnp.asarray, (hrb.in_rows, hrb.out_rows, hrb.kernel)))
-            y = ops.subm_conv(x, kernel, rb, spec.center, bias)
+            y = ops.subm_conv(x, kernel, rb, spec, bias)
         out.append(_check(name, y, d[f"{name}.out"], rtol))
     if "down.weight" in d:
         coarse, parent, kidx = tables.downsample(coords)

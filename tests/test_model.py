@@ -13,7 +13,8 @@ from flax import traverse_util
 from sfpnet_jax import parity
 from sfpnet_jax.model.config import PAPER_CONFIG, SFPNetConfig
 from sfpnet_jax.model.official import CheckpointMismatch, convert_state_dict, read_state_dict
-from sfpnet_jax.model.sfpnet import SFPNet, Switches, count_params, point_logits
+from sfpnet_jax.model.sfpnet import SFPNet, Switches, count_params
+from sfpnet_jax.sparse import ops
 from sfpnet_jax.sparse.batch import FrameVoxels, build_batch
 
 @functools.lru_cache(maxsize=None)
@@ -114,9 +115,10 @@ def test_frame_alone_equals_frame_in_batch(small_setup):
 
 
 def test_point_logits_follow_inverse_index():
+    """Per-point logits are a row lookup through the inverse index (``broadcast_segments``)."""
     logits = jnp.arange(12.0).reshape(4, 3)
     pv = jnp.asarray([2, 0, 4, 1])           # 4 = padding sentinel
-    out = point_logits(logits, pv)
+    out = ops.broadcast_segments(logits, pv)
     np.testing.assert_array_equal(out[0], logits[2])
     np.testing.assert_array_equal(out[2], 0.0)
 

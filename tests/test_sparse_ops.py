@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sfpnet_jax.sparse import nn as sparse_nn
 from sfpnet_jax.sparse import ops, tables
 from sfpnet_jax.sparse.tables import KernelSpec
 
@@ -55,7 +56,7 @@ def test_subm_conv_matches_dense_forward_and_grads(spec, impl):
     cj = jnp.asarray(coords)
 
     def sparse(x, w):
-        return ops.subm_conv(x, w, rb, spec.center, bias, impl=impl)
+        return ops.subm_conv(x, w, rb, spec, bias, impl=impl)
 
     def dense(x, w):
         return dense_subm(x, w, cj, spec, frames=2) + bias
@@ -137,10 +138,10 @@ def test_padding_rows_never_influence_valid_rows():
     rng = np.random.default_rng(3)
     coords = random_voxels(rng, n=120)[:, 1:]
     spec = KernelSpec.cubic(3)
-    b = build_batch([FrameVoxels(coords, np.zeros((120, 1), np.float32))], [[spec], []],
+    b = build_batch([FrameVoxels(coords, np.zeros((120, 3), np.float32))], [[spec], []],
                     policy=CapacityPolicy(min_voxels=256), tile=16)
     lvl = b.levels[0]
-    rb = jax.tree_util.tree_map(jnp.asarray, lvl.rulebooks[spec.name])
+    rb = jax.tree_util.tree_map(jnp.asarray, lvl.rulebooks[spec])
     valid = jnp.asarray(lvl.valid)
     cap = lvl.capacity
     w = jnp.asarray(rng.standard_normal((27, 3, 3)), jnp.float32)
@@ -148,7 +149,7 @@ def test_padding_rows_never_influence_valid_rows():
     garbage = jnp.where(valid[:, None], x, 1e6)
 
     def f(x):
-        y = ops.subm_conv(x, w, rb, spec.center)
+        y = ops.subm_conv(x, w, rb, spec)
         return (jnp.where(valid[:, None], y, 0.0) ** 2).sum(), y
 
     (l1, y1), g1 = jax.value_and_grad(f, has_aux=True)(jnp.where(valid[:, None], x, 0.0))
@@ -166,7 +167,7 @@ def test_vmap_over_weights_and_inputs():
     rb = to_rulebook(tables.subm_rulebook(tables.neighbor_table(coords, spec), spec, tile=32))
     xs = jnp.asarray(rng.standard_normal((3, len(coords), 4)), jnp.float32)
     ws = jnp.asarray(rng.standard_normal((3, 27, 4, 5)), jnp.float32)
-    f = lambda x, w: ops.subm_conv(x, w, rb, spec.center)
+    f = lambda x, w: ops.subm_conv(x, w, rb, spec)
     batched = jax.jit(jax.vmap(f))(xs, ws)
     for i in range(3):
         np.testing.assert_allclose(batched[i], f(xs[i], ws[i]), rtol=1e-5, atol=1e-5)
@@ -179,7 +180,7 @@ def test_batch_norm_and_pooling_ignore_padding():
     x = jnp.asarray(rng.standard_normal((10, 3)), jnp.float32)
     valid = jnp.asarray([True] * 7 + [False] * 3)
     garbage = jnp.where(valid[:, None], x, 1e5)
-    mean, var, count = ops.masked_moments(garbage, valid)
+    mean, var, count = sparse_nn.masked_moments(garbage, valid)
     np.testing.assert_allclose(mean, np.asarray(x[:7]).mean(0), rtol=1e-5)
     np.testing.assert_allclose(var, np.asarray(x[:7]).var(0), rtol=1e-5)
     assert float(count) == 7

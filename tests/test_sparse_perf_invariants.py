@@ -53,7 +53,7 @@ def _fwd_bwd(impl, case, fused=True):
 
     def f(x, w):
         if fused:
-            y = ops.subm_conv(x, w, rb, spec.center, impl=impl)
+            y = ops.subm_conv(x, w, rb, spec, impl=impl)
         else:
             y = jnp.dot(x, w[spec.center]) + ops.sparse_conv(x, w, rb, x.shape[0], impl=impl)
         return y
@@ -83,7 +83,7 @@ def test_scan_vmap_shared_rulebook(case):
     wb = jnp.stack([case["w"], -case["w"]])
 
     def loss(x, w):
-        return (ops.subm_conv(x, w, rb, spec.center, impl="scan")[:n] ** 2).sum()
+        return (ops.subm_conv(x, w, rb, spec, impl="scan")[:n] ** 2).sum()
 
     gb = jax.jit(jax.vmap(jax.grad(loss, (0, 1))))(xb, wb)
     for b in range(2):

@@ -50,7 +50,7 @@ def test_submanifold_matches_spconv(operators, k):
     else:
         rb = tables.subm_rulebook(tables.neighbor_table(coords, spec), spec)
         rb = ops.Rulebook(*map(jnp.asarray, (rb.in_rows, rb.out_rows, rb.kernel)))
-        out = ops.subm_conv(x, w, rb, spec.center, b)
+        out = ops.subm_conv(x, w, rb, spec, b)
     assert_close(f"subm{k}", out, operators[f"subm{k}.out"])
 
 

@@ -169,7 +169,8 @@ def test_batch_levels_and_frames_never_mix():
     for li, lvl in enumerate(b.levels):
         n = int(lvl.valid.sum())
         assert lvl.capacity >= n and lvl.capacity % 256 == 0
-        for name, rb in lvl.rulebooks.items():
+        assert set(lvl.rulebooks) == set(kernels[li])
+        for rb in lvl.rulebooks.values():
             real = rb.out_rows < lvl.capacity
             assert (rb.in_rows[real] < n).all() and (rb.out_rows[real] < n).all()
             assert (lvl.sample_id[rb.in_rows[real]] == lvl.sample_id[rb.out_rows[real]]).all()

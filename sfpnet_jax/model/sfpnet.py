@@ -26,7 +26,9 @@ from flax import struct
 
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.sparse import ops
-from sfpnet_jax.sparse.batch import Level, SparseBatch
+from sfpnet_jax.sparse.batch import Level, SparseBatch, check_kernels, placeholder_batch
+from sfpnet_jax.sparse.nn import (BatchNorm, DownConv3d, LayerNorm, SubMConv3d, UpConv3d,
+                                  torch_bias_init, torch_default_init)
 from sfpnet_jax.sparse.tables import KernelSpec
 
 Array = jax.Array
@@ -67,101 +69,6 @@ def positional_embedding(xyz: Array) -> Array:
     return jnp.stack([jnp.sin(a), jnp.cos(a)], axis=-1).reshape(xyz.shape[0], 6)
 
 
-def torch_default_init(key, shape, dtype=jnp.float32):
-    """PyTorch/spconv default weight init U(-1/sqrt(fan_in), 1/sqrt(fan_in)); fan_in = all but
-    the last dim (``[in, out]`` Dense kernels: in; ``[K, C_in, C_out]`` conv kernels: K C_in).
-
-    ``kaiming_uniform_(a=sqrt(5))`` of ``nn.Linear`` and spconv's ``reset_parameters`` reduce to
-    this bound: gain sqrt(2 / (1 + 5)) times sqrt(3 / fan_in) = 1 / sqrt(fan_in)."""
-    fan_in = 1
-    for s in shape[:-1]:
-        fan_in *= s
-    bound = 1.0 / jnp.sqrt(fan_in)
-    return jax.random.uniform(key, shape, dtype, -bound, bound)
-
-
-def torch_bias_init(fan_in: int):
-    """PyTorch/spconv default bias init U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (``nn.Linear``: fan_in
-    = in features; spconv: kernel volume times input channels)."""
-
-    def init(key, shape, dtype=jnp.float32):
-        bound = 1.0 / jnp.sqrt(float(fan_in))
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
-
-    return init
-
-
-class SubMConv(nn.Module):
-    """Submanifold convolution; kernel stored as [K, C_in, C_out] (C-order kernel index)."""
-
-    features: int
-    spec: KernelSpec
-    use_bias: bool = False
-
-    @nn.compact
-    def __call__(self, x: Array, level: Level) -> Array:
-        kernel = self.param("kernel", torch_default_init, (self.spec.volume, x.shape[-1], self.features))
-        fan_in = self.spec.volume * x.shape[-1]
-        bias = (self.param("bias", torch_bias_init(fan_in), (self.features,))
-                if self.use_bias else None)
-        kernel = kernel.astype(x.dtype)
-        bias = None if bias is None else bias.astype(x.dtype)
-        if self.spec.volume == 1:
-            return ops.pointwise_conv(x, kernel[0], bias)
-        return ops.subm_conv(x, kernel, level.rulebooks[self.spec.name], self.spec.center, bias)
-
-
-class BatchNorm(nn.Module):
-    """BatchNorm1d over valid rows only (PyTorch semantics: biased variance to normalise,
-    unbiased variance in the running estimate, ``running = (1 - momentum) running + momentum
-    batch``). ``axis_name`` reduces statistics across devices under ``shard_map``/``pmap``."""
-
-    eps: float = 1e-4
-    momentum: float = 0.1
-    axis_name: str | None = None
-
-    @nn.compact
-    def __call__(self, x: Array, valid: Array, train: bool) -> Array:
-        c = x.shape[-1]
-        scale = self.param("scale", nn.initializers.ones, (c,))
-        bias = self.param("bias", nn.initializers.zeros, (c,))
-        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
-        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
-        if not train:
-            return ops.batch_norm(x.astype(jnp.float32), ra_mean.value, ra_var.value, scale, bias,
-                                  self.eps).astype(x.dtype)
-        x32 = x.astype(jnp.float32)
-        m = valid.astype(jnp.float32)[:, None]
-        count = m.sum()
-        total = (x32 * m).sum(0)
-        if self.axis_name is not None:
-            count = jax.lax.psum(count, self.axis_name)
-            total = jax.lax.psum(total, self.axis_name)
-        count = jnp.maximum(count, 1.0)
-        mean = total / count
-        sq = (jnp.square(x32 - mean) * m).sum(0)
-        if self.axis_name is not None:
-            sq = jax.lax.psum(sq, self.axis_name)
-        var = sq / count
-        if not self.is_initializing():
-            unbiased = var * count / jnp.maximum(count - 1.0, 1.0)
-            ra_mean.value = (1 - self.momentum) * ra_mean.value + self.momentum * mean
-            ra_var.value = (1 - self.momentum) * ra_var.value + self.momentum * unbiased
-        return ops.batch_norm(x32, mean, var, scale, bias, self.eps).astype(x.dtype)
-
-
-class LayerNorm(nn.Module):
-    eps: float = 1e-5
-
-    @nn.compact
-    def __call__(self, x: Array) -> Array:
-        c = x.shape[-1]
-        scale = self.param("scale", nn.initializers.ones, (c,))
-        bias = self.param("bias", nn.initializers.zeros, (c,))
-        # statistics in float32 whatever the compute dtype
-        return ops.layer_norm(x.astype(jnp.float32), scale, bias, self.eps).astype(x.dtype)
-
-
 class Dense(nn.Module):
     """Linear layer, kernel [in, out], initialised as ``torch.nn.Linear`` (weights and bias
     U(+-1/sqrt(in))): the authors' modules keep PyTorch's defaults."""
@@ -196,11 +103,11 @@ class ResidualBlock(nn.Module):
         if x.shape[-1] == self.features:
             shortcut = x
         else:
-            shortcut = SubMConv(self.features, KernelSpec.cubic(1), name="i_branch")(x, level)
+            shortcut = SubMConv3d(self.features, KernelSpec.cubic(1), name="i_branch")(x, level)
         y = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name, name="bn1")(x, level.valid, train)
-        y = SubMConv(self.features, k3, name="conv1")(nn.relu(y), level)
+        y = SubMConv3d(self.features, k3, name="conv1")(nn.relu(y), level)
         y = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name, name="bn2")(y, level.valid, train)
-        y = SubMConv(self.features, k3, name="conv2")(nn.relu(y), level)
+        y = SubMConv3d(self.features, k3, name="conv2")(nn.relu(y), level)
         return y + shortcut
 
 
@@ -223,7 +130,7 @@ class FocalLayer(nn.Module):
 
     @nn.compact
     def __call__(self, ctx: Array, level: Level) -> Array:
-        ctx = SubMConv(ctx.shape[-1], self.spec, use_bias=True, name="ctx")(ctx, level)
+        ctx = SubMConv3d(ctx.shape[-1], self.spec, use_bias=True, name="ctx")(ctx, level)
         return LayerNorm(self.cfg.ln_eps, name="ln")(jax.nn.gelu(ctx, approximate=False))
 
 
@@ -255,7 +162,7 @@ class SFPM(nn.Module):
             ctx_global = jax.nn.gelu(ops.broadcast_segments(pooled, level.sample_id),
                                      approximate=False).astype(ctx.dtype)
             ctx_all = ctx_all + switches.global_pool * ctx_global * gates[:, num_l:num_l + 1]
-        modulator = SubMConv(c, KernelSpec.cubic(1), use_bias=True, name="h")(ctx_all, level)
+        modulator = SubMConv3d(c, KernelSpec.cubic(1), use_bias=True, name="h")(ctx_all, level)
         self.sow("intermediates", "gates", gates)
         self.sow("intermediates", "modulator", modulator)
         return Dense(c, name="proj")(q * modulator)
@@ -289,29 +196,39 @@ class SFPBlock(nn.Module):
 
 
 class DownPath(nn.Module):
-    """BN -> ReLU -> stride-2 kernel-2 sparse conv to the next level."""
+    """BN -> ReLU -> stride-2 kernel-2 sparse conv to the next level.
+
+    The conv shares this module's scope, so its kernel is ``<name>/kernel`` next to
+    ``<name>/bn`` (the authors' layout)."""
 
     features: int
     cfg: SFPNetConfig
 
-    @nn.compact
+    def setup(self):
+        self.bn = BatchNorm(self.cfg.bn_eps, self.cfg.bn_momentum, self.cfg.bn_axis_name)
+        self.down = DownConv3d(self.features)
+        nn.share_scope(self, self.down)
+
     def __call__(self, x: Array, level: Level, coarse: Level, train: bool) -> Array:
-        y = nn.relu(BatchNorm(self.cfg.bn_eps, self.cfg.bn_momentum, self.cfg.bn_axis_name, name="bn")(x, level.valid, train))
-        kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
-        return ops.down_conv(y, kernel.astype(y.dtype), level.down, coarse.capacity)
+        y = nn.relu(self.bn(x, level.valid, train))
+        return self.down(y, level, coarse)
 
 
 class UpPath(nn.Module):
-    """BN -> ReLU -> inverse conv back onto the finer level's voxels."""
+    """BN -> ReLU -> inverse conv back onto the finer level's voxels (kernel in this scope,
+    as in :class:`DownPath`)."""
 
     features: int
     cfg: SFPNetConfig
 
-    @nn.compact
+    def setup(self):
+        self.bn = BatchNorm(self.cfg.bn_eps, self.cfg.bn_momentum, self.cfg.bn_axis_name)
+        self.up = UpConv3d(self.features)
+        nn.share_scope(self, self.up)
+
     def __call__(self, x: Array, coarse: Level, fine: Level, train: bool) -> Array:
-        y = nn.relu(BatchNorm(self.cfg.bn_eps, self.cfg.bn_momentum, self.cfg.bn_axis_name, name="bn")(x, coarse.valid, train))
-        kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
-        return ops.up_conv(y, kernel.astype(y.dtype), fine.down, fine.capacity)
+        y = nn.relu(self.bn(x, coarse.valid, train))
+        return self.up(y, coarse, fine)
 
 
 class UBlock(nn.Module):
@@ -364,6 +281,7 @@ class SFPNet(nn.Module):
         c = self.cfg
         if switches is None:
             switches = Switches.full(c.focal_level)
+        check_kernels(batch, c.kernels_per_level())
         feats = batch.feats
         if feats.shape[-1] != c.input_c:
             raise ValueError(f"SFPNet: batch has {feats.shape[-1]} feature channels, config "
@@ -371,15 +289,10 @@ class SFPNet(nn.Module):
         x = jnp.concatenate([feats, positional_embedding(batch.positions)], axis=-1)
         x = x.astype(jnp.dtype(c.compute_dtype))
         lvl0 = batch.levels[0]
-        x = SubMConv(c.m, KernelSpec.cubic(3), name="input_conv")(x, lvl0)
+        x = SubMConv3d(c.m, KernelSpec.cubic(3), name="input_conv")(x, lvl0)
         x = UBlock(c, 0, name="unet")(x, batch, switches, train)
         x = OutputLayer(c, name="output_layer")(x, lvl0, train)
         return Dense(c.classes, name="linear")(x).astype(jnp.float32)
-
-
-def point_logits(voxel_logits: Array, point_voxel: Array) -> Array:
-    """Per-point logits through the voxelizer's inverse index (padding points get zeros)."""
-    return jnp.take(voxel_logits, point_voxel, axis=0, mode="fill", fill_value=0)
 
 
 def count_params(cfg: SFPNetConfig) -> int:
@@ -396,19 +309,7 @@ def _numel(shape) -> int:
 
 def dummy_batch(cfg: SFPNetConfig, capacity: int = 256, tile: int = 16) -> SparseBatch:
     """A shape-only batch (for ``init``/``eval_shape``): every level ``capacity`` rows."""
-    import numpy as np
-
-    from sfpnet_jax.sparse.batch import _empty_rulebook
-
-    levels = []
-    for li, specs in enumerate(cfg.kernels_per_level()):
-        rbs = {s.name: _empty_rulebook(1, tile, capacity, capacity) for s in specs}
-        down = _empty_rulebook(1, tile, capacity, capacity) if li + 1 < cfg.num_levels else None
-        levels.append(Level(coords=np.zeros((capacity, 4), np.int32), valid=np.ones(capacity, bool),
-                            sample_id=np.zeros(capacity, np.int32), rulebooks=rbs, down=down))
-    return SparseBatch(feats=np.zeros((capacity, cfg.input_c), np.float32), labels=None,
-                       xyz=np.zeros((capacity, 3), np.float32),
-                       levels=tuple(levels), num_frames=1)
+    return placeholder_batch(cfg.kernels_per_level(), cfg.input_c, capacity, tile)
 
 
 def param_shapes(cfg: SFPNetConfig) -> Any:
