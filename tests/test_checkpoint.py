@@ -151,14 +151,15 @@ def test_failure_mid_save_keeps_previous(tmp_path, monkeypatch, async_save: bool
         pass
 
     with CheckpointManager(tmp_path, async_save=async_save) as mngr2:
-        assert mngr2.removed_tmp_dirs  # leftovers of the crashed save deleted
-        assert not any(".orbax-checkpoint-tmp" in d for d in _list_dir(mngr2))
+        assert mngr2.removed_tmp_dirs  # leftovers of the crashed save found ...
         assert mngr2.latest_step() == 1
         state, meta = mngr2.restore(target_like=_state(0))
         _assert_same(state, good)
         assert meta == {"epoch": 1}
         assert mngr2.save(2, _state(2), meta={"epoch": 2})
         mngr2.wait_until_finished()
+        # ... and deleted by orbax (cleanup_tmp_directories) before its first save
+        assert not any(".orbax-checkpoint-tmp" in d for d in _list_dir(mngr2))
         assert mngr2.all_steps() == [1, 2]
 
 
@@ -187,3 +188,76 @@ def test_save_load_pytree(tmp_path) -> None:
     tree2 = jax.tree.map(lambda x: x + 1, tree)
     save_pytree(path, tree2, overwrite=True)
     _assert_same(load_pytree(path, like=tree), tree2)
+
+
+def _largest_file(folder: str) -> str:
+    files = [os.path.join(r, f) for r, _, fs in os.walk(folder) for f in fs]
+    return max(files, key=os.path.getsize)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "remove_metadata"])
+def test_damaged_newest_step_falls_back(tmp_path, capfd, damage: str) -> None:
+    with CheckpointManager(tmp_path, max_to_keep=3, async_save=False) as mngr:
+        mngr.save(1, _state(1), meta={"epoch": 1})
+        mngr.save(2, _state(2), meta={"epoch": 2})
+        step2 = mngr.step_dir(2)
+    if damage == "truncate":
+        path = _largest_file(os.path.join(step2, "state"))
+        with open(path, "r+b") as f:
+            f.truncate(os.path.getsize(path) // 2)
+    else:
+        os.remove(os.path.join(step2, "state", "_METADATA"))
+    capfd.readouterr()
+    with CheckpointManager(tmp_path, max_to_keep=3, async_save=False) as mngr:
+        assert mngr.latest_step() == 2
+        state, meta = mngr.restore(target_like=_state(0))
+        _assert_same(state, _state(1))
+        assert meta == {"epoch": 1}
+        err = capfd.readouterr().err
+        warnings = [line for line in err.splitlines() if line.strip()]
+        assert len(warnings) == 1 and warnings[0].startswith("warning: checkpoint ") \
+            and step2 in warnings[0] and "resuming from step 1" in warnings[0], err
+        assert "Traceback" not in err
+        # kept (renamed, never deleted) and no longer a step: step 2 can be written again
+        assert os.path.isdir(step2 + ".damaged") and not os.path.exists(step2)
+        assert mngr.all_steps() == [1]
+        assert mngr.save(2, _state(3), meta={"epoch": 3})
+        _assert_same(mngr.restore(target_like=_state(0))[0], _state(3))
+        assert os.path.isdir(step2 + ".damaged")
+
+
+def test_every_step_unreadable_raises_and_renames_nothing(tmp_path) -> None:
+    with CheckpointManager(tmp_path, async_save=False) as mngr:
+        mngr.save(1, {"x": np.zeros(3, np.float32)})
+        mngr.save(2, {"x": np.zeros(3, np.float32)})
+        with pytest.raises(Exception):  # a target that does not match any step (config change)
+            mngr.restore(target_like={"x": np.zeros(3, np.float32), "y": np.zeros(2, np.float32)})
+        assert mngr.all_steps() == [1, 2]
+        assert not any(d.endswith(".damaged") for d in _list_dir(mngr))
+
+
+def test_restore_into_target_shardings(tmp_path) -> None:
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+    from sfpnet_jax.train.checkpoint import abstract_like
+
+    devices = np.asarray(jax.devices())
+    mesh = Mesh(devices, ("d",))
+    n = len(devices)
+    x = jax.device_put(jnp.arange(4 * n * 3, dtype=jnp.float32).reshape(4 * n, 3),
+                       NamedSharding(mesh, P("d")))
+    w = jax.device_put(jnp.ones((5,), jnp.bfloat16), NamedSharding(mesh, P()))
+    tree = {"x": x, "w": w, "epoch": 3}
+    with CheckpointManager(tmp_path, async_save=False) as mngr:
+        mngr.save(1, tree)
+        target = abstract_like(tree)
+        assert isinstance(target["x"], jax.ShapeDtypeStruct) and target["x"].sharding == x.sharding
+        out, _ = mngr.restore(target_like=target)
+        assert out["x"].sharding == x.sharding and out["w"].sharding == w.sharding
+        assert out["w"].dtype == jnp.bfloat16 and out["epoch"] == 3
+        np.testing.assert_array_equal(np.asarray(out["x"]), np.asarray(x))
+        # a struct without a sharding is restored replicated over all devices (not device 0)
+        bare, _ = mngr.restore(1, target_like={"x": jax.ShapeDtypeStruct(x.shape, x.dtype),
+                                               "w": jax.ShapeDtypeStruct(w.shape, w.dtype), "epoch": 0})
+        assert bare["x"].sharding.is_fully_replicated
+        assert len(bare["x"].sharding.device_set) == n

@@ -1,50 +1,62 @@
 """Checkpointing on top of ``orbax.checkpoint`` (written against orbax 0.12).
 
-:class:`CheckpointManager` keeps the last ``max_to_keep`` checkpoints AND the
-best one by a validation metric (default ``miou``, higher is better) in
-``<workdir>/checkpoints/<step>/``.  This uses orbax's own preservation
-policies -- ``AnyPreservationPolicy([LatestN(n), BestN(n=1)])`` -- so a
-single directory and a single orbax manager handle both; checkpoints saved
-without metrics are only protected by ``LatestN``.  Metrics are stored inside
-each step directory, so "best" survives restarts.
+:class:`CheckpointManager` wraps one ``orbax.checkpoint.CheckpointManager`` over
+``<workdir>/checkpoints/<step>/`` and configures it with orbax's own options:
 
-Each step directory holds two items: ``state`` (any pytree of jax / numpy
-arrays and Python scalars -- params, optimizer state, step counter, ...,
-saved with ``StandardSave``) and ``meta`` (a small JSON dict: epoch,
-data-iterator position, rng seed, config hash, ...).
+* **retention**: ``CheckpointManagerOptions(preservation_policy=AnyPreservationPolicy(
+  [LatestN(n=max_to_keep), BestN(n=1, get_metric_fn=..., keep_checkpoints_without_metrics=False)]))``
+  (orbax 0.12's replacement for the deprecated ``max_to_keep``/``keep_checkpoints_without_metrics``
+  fields): the last ``max_to_keep`` checkpoints AND the best one by a validation metric (default
+  ``miou``, higher is better). ``best_fn``/``best_mode`` are set too, so orbax writes each step's
+  metrics next to it and "best" survives restarts. Orbax decides from the saved metrics, so with
+  the same (globally reduced) metrics every process keeps the same steps.
+* **async save** (``enable_async_checkpointing``): :meth:`CheckpointManager.save` returns once
+  device arrays are copied off the device; errors surface at the next save /
+  :meth:`CheckpointManager.wait_until_finished` / :meth:`CheckpointManager.close`.
+* **atomicity**: orbax writes a step into ``<step>.orbax-checkpoint-tmp`` and renames it after
+  everything (incl. a commit marker) is written; tmp folders are never listed as steps and
+  ``cleanup_tmp_directories=True`` removes leftovers of a crashed save when a manager is opened.
+* **multi-process**: every process calls :meth:`save`/:meth:`restore` with the same global
+  ``jax.Array`` tree; orbax writes each shard once (one copy on disk, the small JSON ``meta`` by
+  the primary process) and synchronises the processes around the commit.
 
-Atomicity (verified in orbax 0.12 source, ``_src/path/atomicity.py``, and in
-``tests/test_checkpoint.py``): on a local / POSIX filesystem orbax writes a
-step into ``<step>.orbax-checkpoint-tmp`` and only renames it to ``<step>``
-after everything (incl. a ``commit_success`` marker) is written.  Directories
-with the tmp suffix are never listed as steps, so a crash or exception
-mid-save leaves the previous checkpoints intact and restorable; leftovers are
-deleted when the next :class:`CheckpointManager` is opened (orbax 0.12's
-``cleanup_tmp_directories`` option is not wired up in the manager, so we do it
-ourselves; single-process use assumed).
+Each step holds two items: ``state`` (any pytree of arrays and Python scalars, saved with
+``StandardSave``) and ``meta`` (a small JSON dict: epoch, step, ...).
 
-With ``async_save=True`` (default) :meth:`CheckpointManager.save` returns
-after device arrays have been copied to host memory; writing continues in a
-background thread and errors surface at the next ``save`` /
-:meth:`CheckpointManager.wait_until_finished` / :meth:`CheckpointManager.close`.
-Do not mutate NumPy leaves in place while a save is in flight.
+**Restore** goes straight into the shardings of an abstract target: give ``target_like`` as a
+pytree of ``jax.ShapeDtypeStruct(shape, dtype, sharding=...)`` (e.g. :func:`abstract_like`
+of the live state, or ``jax.eval_shape`` output with shardings) and each process reads only
+its shards; concrete ``jax.Array`` leaves stand for their own sharding. A struct without a
+sharding is restored replicated over all devices (never pinned to one device).
+
+**Damaged checkpoints**: :meth:`restore` without a step tries the newest step first; if it does
+not read back (a truncated or missing file) but an older one does, the damaged step is named in
+one warning line, renamed to ``<step>.damaged`` (kept for inspection, never deleted; orbax no
+longer lists it, so retention and later saves at that step are unaffected) and the newest good
+step is returned. When no step reads back, the newest step's error is raised unchanged (a config
+that does not match the checkpoints fails every step alike and renames nothing). The decision is
+taken from every process's result, so all processes agree.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import os
-import shutil
+import sys
 from typing import Any, Mapping
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 
-__all__ = ["CheckpointManager", "save_pytree", "load_pytree"]
+__all__ = ["CheckpointManager", "abstract_like", "save_pytree", "load_pytree"]
 
 _TMP_SUFFIX = ".orbax-checkpoint-tmp"
+DAMAGED_SUFFIX = ".damaged"
+log = logging.getLogger(__name__)
 
 
 def _metric_value(metrics: Mapping[str, Any] | None, *, name: str, mode: str) -> float:
@@ -71,31 +83,48 @@ def _clean_metrics(metrics: Mapping[str, Any]) -> dict[str, float | None]:
     return out
 
 
-def _with_default_sharding(tree: Any) -> Any:
-    """Give ``jax.ShapeDtypeStruct`` leaves without sharding a single-device one."""
-    device = jax.devices()[0]
+def _replicated() -> jax.sharding.Sharding:
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("all",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+
+def abstract_like(tree: Any, sharding: jax.sharding.Sharding | None = None) -> Any:
+    """The restore target of ``tree``: ``jax.ShapeDtypeStruct`` leaves with ``sharding`` (default:
+    each jax.Array's own sharding; replicated over all devices for host arrays). Python scalars
+    stay as they are."""
+    def leaf(x: Any) -> Any:
+        if isinstance(x, (jax.Array, np.ndarray, np.generic, jax.ShapeDtypeStruct)):
+            s = sharding or getattr(x, "sharding", None) or _replicated()
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)
+        return x
+
+    return jax.tree.map(leaf, tree)
+
+
+def _with_sharding(tree: Any) -> Any:
+    """``ShapeDtypeStruct`` leaves without a sharding -> replicated over all devices."""
+    rep = None
 
     def fix(x: Any) -> Any:
+        nonlocal rep
         if isinstance(x, jax.ShapeDtypeStruct) and getattr(x, "sharding", None) is None:
-            return jax.ShapeDtypeStruct(
-                x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(device)
-            )
+            rep = rep or _replicated()
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep)
         return x
 
     return jax.tree.map(fix, tree)
 
 
-def _remove_tmp_dirs(directory: str) -> list[str]:
-    """Delete leftover ``*.orbax-checkpoint-tmp*`` entries of a crashed save."""
-    removed = []
-    if not os.path.isdir(directory):
-        return removed
-    for name in os.listdir(directory):
-        if _TMP_SUFFIX in name:
-            path = os.path.join(directory, name)
-            shutil.rmtree(path, ignore_errors=True) if os.path.isdir(path) else os.remove(path)
-            removed.append(name)
-    return removed
+def _all_processes_ok(ok: bool) -> bool:
+    """``ok`` on every process (identical answer everywhere)."""
+    if jax.process_count() == 1:
+        return ok
+    return bool(np.min(multihost_utils.process_allgather(np.int32(ok))))
+
+
+def _first_line(e: BaseException) -> str:
+    text = (str(e) or type(e).__name__).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}"[:300]
 
 
 class CheckpointManager:
@@ -110,7 +139,8 @@ class CheckpointManager:
       async_save: write in a background thread (see module doc).
       save_interval_steps: orbax only saves at multiples of this (unless
         ``force=True``).
-      cleanup_tmp: delete tmp dirs of interrupted saves on open.
+      cleanup_tmp: delete tmp dirs of interrupted saves (orbax's ``cleanup_tmp_directories``:
+        started on open, done before the first save); ``removed_tmp_dirs`` names those found.
     """
 
     def __init__(
@@ -131,30 +161,26 @@ class CheckpointManager:
             raise ValueError(f"best_mode must be 'max' or 'min', got {best_mode!r}")
         self.directory = os.path.abspath(os.path.join(os.fspath(workdir), subdir))
         self.best_metric = best_metric
-        self.removed_tmp_dirs = _remove_tmp_dirs(self.directory) if cleanup_tmp else []
+        self.removed_tmp_dirs = (sorted(n for n in os.listdir(self.directory) if _TMP_SUFFIX in n)
+                                 if cleanup_tmp and os.path.isdir(self.directory) else [])
         policies: list[Any] = [ocp.checkpoint_managers.LatestN(n=max_to_keep)]
         best_fn = None
         if best_metric is not None:
             best_fn = functools.partial(_metric_value, name=best_metric, mode=best_mode)
-            policies.append(
-                ocp.checkpoint_managers.BestN(
-                    get_metric_fn=best_fn,
-                    reverse=(best_mode == "min"),
-                    n=1,
-                    keep_checkpoints_without_metrics=False,
-                )
-            )
+            policies.append(ocp.checkpoint_managers.BestN(
+                get_metric_fn=best_fn, reverse=(best_mode == "min"), n=1,
+                keep_checkpoints_without_metrics=False))
         options = ocp.CheckpointManagerOptions(
             save_interval_steps=save_interval_steps,
-            best_fn=best_fn,  # needed for metrics to be written and best_step()
+            best_fn=best_fn,  # orbax writes each step's metrics and answers best_step()
             best_mode=best_mode,
             preservation_policy=ocp.checkpoint_managers.AnyPreservationPolicy(policies),
             enable_async_checkpointing=async_save,
+            cleanup_tmp_directories=cleanup_tmp,
             create=True,
         )
-        self._mngr = ocp.CheckpointManager(
-            self.directory, options=options, item_names=("state", "meta")
-        )
+        # orbax starts removing tmp folders on open and finishes before the first save
+        self._mngr = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
 
     # -- queries -----------------------------------------------------------
     def latest_step(self) -> int | None:
@@ -165,9 +191,7 @@ class CheckpointManager:
         """Step with the best ``best_metric`` among kept checkpoints, or ``None``."""
         if self.best_metric is None:
             return None
-        infos = [(s, self._mngr.metrics(s)) for s in self._mngr.all_steps()]
-        infos = [(s, m) for s, m in infos if m is not None and m.get(self.best_metric) is not None]
-        if not infos:
+        if not any((self.metrics(s) or {}).get(self.best_metric) is not None for s in self.all_steps()):
             return None
         return self._mngr.best_step()
 
@@ -178,7 +202,10 @@ class CheckpointManager:
     def metrics(self, step: int) -> dict[str, Any] | None:
         """Metrics stored with ``step`` (``None`` if saved without)."""
         m = self._mngr.metrics(step)
-        return None if m is None else dict(m)
+        return dict(m) if m else None
+
+    def step_dir(self, step: int) -> str:
+        return os.path.join(self.directory, str(int(step)))
 
     # -- save / restore ----------------------------------------------------
     def save(
@@ -192,40 +219,74 @@ class CheckpointManager:
     ) -> bool:
         """Save ``state`` (+ JSON ``meta``, + scalar ``metrics`` for ranking).
 
-        Returns whether a checkpoint was written (orbax skips steps that are not
-        a multiple of ``save_interval_steps`` or not newer than the latest,
-        unless ``force``).  Retention is applied after the save.
+        Every process calls it with the same global arrays. Returns whether a checkpoint was
+        written (orbax skips steps that are not a multiple of ``save_interval_steps`` or not
+        newer than the latest, unless ``force``). Retention is applied after the save; a step
+        without metrics (saved with an empty dict, so orbax has metrics to track) is protected
+        by ``LatestN`` only.
         """
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(state),
             meta=ocp.args.JsonSave(dict(meta or {})),
         )
-        # Without metrics a checkpoint is protected by LatestN only.
-        clean = None if metrics is None else _clean_metrics(metrics)
+        clean = {} if metrics is None else _clean_metrics(metrics)
         return bool(self._mngr.save(int(step), args=args, metrics=clean, force=force))
 
-    def restore(self, step: int | None = None, target_like: Any = None) -> tuple[Any, dict[str, Any]]:
-        """Restore ``(state, meta)`` of ``step`` (default: latest).
-
-        ``target_like``: a pytree with the structure of the saved state whose
-        leaves are arrays or ``jax.ShapeDtypeStruct``; the result then has the
-        same structure (namedtuples of optax states included), dtypes and, for
-        jax leaves, shardings.  Without it the raw saved tree (dicts / lists,
-        jax arrays) is returned.  Raises ``FileNotFoundError`` if there is no
-        checkpoint.
-        """
-        if step is None:
-            step = self.latest_step()
-            if step is None:
-                raise FileNotFoundError(f"no checkpoint in {self.directory}")
-        if target_like is not None:
-            state_args = ocp.args.StandardRestore(_with_default_sharding(target_like))
-        else:
-            state_args = ocp.args.StandardRestore()
+    def _restore_step(self, step: int, target_like: Any) -> tuple[Any, dict[str, Any]]:
+        state_args = (ocp.args.StandardRestore(_with_sharding(target_like)) if target_like is not None
+                      else ocp.args.StandardRestore())
         out = self._mngr.restore(
-            int(step), args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore())
-        )
+            int(step), args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore()))
         return out["state"], dict(out["meta"] or {})
+
+    def restore(self, step: int | None = None, target_like: Any = None) -> tuple[Any, dict[str, Any]]:
+        """Restore ``(state, meta)`` of ``step``, or of the newest step that reads back.
+
+        ``target_like``: a pytree with the structure of the saved state whose leaves are
+        ``jax.ShapeDtypeStruct`` (with ``sharding``), arrays or Python scalars; the result then
+        has the same structure (namedtuples of optax states included), dtypes and, for jax
+        leaves, shardings, read directly into those shardings. Without it the raw saved tree
+        (dicts / lists, jax arrays) is returned.
+
+        With ``step=None`` a damaged newest step is set aside (see module doc). Raises
+        ``FileNotFoundError`` if there is no checkpoint.
+        """
+        if step is not None:
+            return self._restore_step(int(step), target_like)
+        steps = sorted(self._mngr.all_steps(), reverse=True)
+        if not steps:
+            raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        failed: list[tuple[int, BaseException]] = []
+        for s in steps:
+            try:
+                result, err = self._restore_step(s, target_like), None
+            except Exception as e:  # noqa: BLE001 -- a damaged step raises whatever its reader does
+                result, err = None, e
+            if not _all_processes_ok(err is None):
+                failed.append((s, err or RuntimeError("does not read back on another process")))
+                continue
+            for bad, e in failed:
+                self._set_aside(bad, e, s)
+            if failed:
+                self._mngr.reload()
+            return result
+        raise failed[0][1]
+
+    def _set_aside(self, step: int, error: BaseException, good: int) -> None:
+        """Rename a damaged step folder to ``<step>.damaged`` (primary process) and say so."""
+        src = self.step_dir(step)
+        dst = src + DAMAGED_SUFFIX
+        n = 1
+        while os.path.exists(dst):
+            n += 1
+            dst = f"{src}{DAMAGED_SUFFIX}{n}"
+        if jax.process_index() == 0:
+            os.rename(src, dst)
+            print(f"warning: checkpoint {src} does not read back ({_first_line(error)}); "
+                  f"kept as {os.path.basename(dst)}, resuming from step {good}",
+                  file=sys.stderr, flush=True)
+        if jax.process_count() > 1:
+            multihost_utils.sync_global_devices(f"sfpnet_jax_ckpt_set_aside_{step}")
 
     def restore_meta(self, step: int | None = None) -> dict[str, Any]:
         """Only the JSON ``meta`` of ``step`` (default: latest)."""
@@ -269,10 +330,11 @@ def load_pytree(path: str | os.PathLike[str], like: Any = None) -> Any:
     """Load a pytree saved by :func:`save_pytree`.
 
     ``like`` (arrays or ``jax.ShapeDtypeStruct``) fixes structure / dtypes /
-    shardings of the result; ``None`` returns the raw saved tree.
+    shardings of the result (structs without a sharding: replicated over all devices);
+    ``None`` returns the raw saved tree.
     """
     path = os.path.abspath(os.fspath(path))
     with ocp.StandardCheckpointer() as ckptr:
         if like is None:
             return ckptr.restore(path)
-        return ckptr.restore(path, _with_default_sharding(like))
+        return ckptr.restore(path, _with_sharding(like))
