@@ -8,6 +8,13 @@ with the config inferred from that checkpoint's keys and shapes (an explicit --c
 than DIR/meta.json's, that is reported), checks DIR/operators.npz and DIR/network.npz, prints the
 maximum absolute and relative error per operator and module and the parameter count, and exits
 non-zero on any mismatch.
+
+Where DIR/train_step.npz exists it also checks one training-mode step (the training loop's own
+loss-and-gradient step, drop path off, cross-entropy = focal loss at gamma 0, the fixture's
+labels): the loss, the training-mode logits, every parameter's gradient (in the authors' names
+and layouts) and every BatchNorm running statistic after the step, one line each. Rule per
+tensor: relative L2 error <= --step-rtol; a gradient whose reference L2 norm is below
+--grad-atol (zero up to rounding) passes when its L2 error is below --grad-atol.
 """
 
 from __future__ import annotations
@@ -52,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
                          "inferred from the checkpoint")
     ap.add_argument("--set", nargs="*", help="override config fields, e.g. classes=16")
     ap.add_argument("--rtol", type=float, default=1e-4, help="max error relative to the largest |value|")
+    ap.add_argument("--step-rtol", type=float, default=parity.StepTolerance.rtol,
+                    help="training-mode step: max relative L2 error per tensor")
+    ap.add_argument("--grad-atol", type=float, default=parity.StepTolerance.grad_atol,
+                    help="training-mode step: absolute L2 floor for gradients that are zero up to rounding")
     args = ap.parse_args(argv)
     jax.config.update("jax_default_matmul_precision", "highest")
     if not (args.fixture / "meta.json").exists():
@@ -70,6 +81,15 @@ def main(argv: list[str] | None = None) -> int:
     bad = [c.name for c in checks if not c.ok]
     print(f"\n{len(checks) - len(bad)}/{len(checks)} checks within rtol={args.rtol:g}"
           + (f"; mismatches: {', '.join(bad)}" if bad else ""))
+    if (args.fixture / parity.TRAIN_STEP_FILE).exists():
+        tol = parity.StepTolerance(rtol=args.step_rtol, grad_atol=args.grad_atol)
+        steps = parity.check_train_step(args.fixture, args.checkpoint, cfg, tol)
+        print("\n" + parity.format_step_table(steps) + "\n\n" + parity.summarize_step_checks(steps))
+        step_bad = [c.name for c in steps if not c.ok]
+        print(f"\n{len(steps) - len(step_bad)}/{len(steps)} training-mode checks within "
+              f"step-rtol={tol.rtol:g} (zero gradients: grad-atol={tol.grad_atol:g})"
+              + (f"; mismatches: {', '.join(step_bad)}" if step_bad else ""))
+        bad += step_bad
     return 1 if bad else 0
 
 

@@ -1,0 +1,67 @@
+"""Training-mode parity with the authors' model (issue 16): one step of the training loop's own
+loss-and-gradient code on ``official-small/train_step.npz`` (drop path off, cross-entropy =
+focal loss at gamma 0) gives the authors' loss, training-mode logits, every parameter's gradient
+and every BatchNorm running statistic, each within :class:`sfpnet_jax.parity.StepTolerance`."""
+
+import numpy as np
+import pytest
+
+from sfpnet_jax import parity
+from sfpnet_jax.model.config import SFPNetConfig
+from sfpnet_jax.model.official import official_shapes
+
+
+@pytest.fixture(scope="module")
+def step_fixture(official_small):
+    if not (official_small / parity.TRAIN_STEP_FILE).exists():
+        pytest.skip(f"{official_small / parity.TRAIN_STEP_FILE} not found (training-mode reference vectors)")
+    return parity.train_step_outputs(official_small), parity.load_train_step(official_small), official_small
+
+
+def test_train_step_matches_official(step_fixture):
+    ours, ref, fixture = step_fixture
+    checks = parity.compare_train_step(ours, ref)
+    bad = [c for c in checks if not c.ok]
+    assert not bad, "\n" + parity.format_step_table(bad)
+    # Every parameter's gradient and every BatchNorm statistic of the model is a line.
+    cfg = SFPNetConfig.from_official(parity.load_meta(fixture)["config"])
+    shapes = official_shapes(cfg)
+    n_grad = sum(1 for k in shapes if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
+    n_stats = sum(1 for k in shapes if k.endswith(("running_mean", "running_var")))
+    kinds = [c.kind for c in checks]
+    assert (kinds.count("loss"), kinds.count("logits")) == (1, 1)
+    assert (kinds.count("grad"), kinds.count("stats")) == (n_grad, n_stats)
+    # The absolute floor decides only for the gradients that are zero up to rounding: the SFP
+    # blocks' fc2 biases (a BatchNorm follows them); every other tensor is judged relatively.
+    zero = {c.name for c in checks if c.note == parity.ZERO_NOTE}
+    assert zero and all(n.endswith(".mlp.fc2.bias") for n in zero), zero
+
+
+@pytest.mark.parametrize("key, scale", [
+    ("loss", 1 + 1e-3),
+    ("logits", 1 + 1e-3),
+    ("grad.unet.u.u.u.u.focalblk.modulation.focal_layers.0.ctx.weight", 1 + 1e-3),
+    ("grad.unet.focalblk.mlp.fc2.bias", 1e-5),                  # zero gradient: absolute floor
+    ("stats.unet.blocks.block0.conv_branch.0.running_var", 1 + 1e-3),
+])
+def test_train_step_check_catches_a_perturbation(step_fixture, key, scale):
+    """The rule fails a 1e-3 relative change of one tensor, and an absolute 1e-5 (L2) change of a
+    zero-up-to-rounding gradient."""
+    ours, ref, _ = step_fixture
+    bad = dict(ours)
+    if key.endswith("fc2.bias"):
+        v = np.zeros_like(ref[key])
+        v.flat[0] = scale
+        bad[key] = ours[key] + v
+    else:
+        bad[key] = ours[key] * scale
+    failed = [c.name for c in parity.compare_train_step(bad, ref) if not c.ok]
+    assert failed == [key]
+
+
+def test_train_step_check_reports_missing_tensors(step_fixture):
+    ours, ref, _ = step_fixture
+    key = "grad.linear.weight"
+    failed = {c.name: c.note for c in parity.compare_train_step({k: v for k, v in ours.items() if k != key}, ref)
+              if not c.ok}
+    assert failed == {key: "not in this model"}
