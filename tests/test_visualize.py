@@ -12,7 +12,7 @@ from sfpnet_jax.data import get_dataset, write_synthetic
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.official import save_converted
 from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
-from sfpnet_jax.viz import figures
+from sfpnet_jax.viz import analysis, figures
 
 CFG = SFPNetConfig(input_c=4, m=8, classes=12, layers=(8, 12, 16), focal_r=((3, 1, 1, 1),),
                    focal_th=((3, 1, 1, 1),), focal_h=((3, 1, 1, 1),), unet_layers=(1, 2, 3))
@@ -97,12 +97,12 @@ def test_kernel_magnitudes_c_order(env):
     centre[2, 2, 2] = 1
     rim = np.ones((5, 5, 5))
     rim[1:4, 1:4, 1:4] = 0
-    uniform = figures.uniform_spread((5, 5, 5))
-    assert figures.kernel_spread(centre) == 0
-    assert figures.kernel_spread(np.pad(np.ones((3, 3, 3)), 1)) < uniform < figures.kernel_spread(rim)
-    r, prof = figures.radial_profile(rim)
+    uniform = analysis.uniform_spread((5, 5, 5))
+    assert analysis.kernel_spread(centre) == 0
+    assert analysis.kernel_spread(np.pad(np.ones((3, 3, 3)), 1)) < uniform < analysis.kernel_spread(rim)
+    r, prof = analysis.radial_profile(rim)
     assert list(r) == [0, 1, 2] and prof[0] == prof[1] == 0
-    assert figures.embed_dilated(np.ones((3, 3, 3)), (2, 1, 1))[0].shape == (5, 3, 3)
+    assert analysis.embed_dilated(np.ones((3, 3, 3)), (2, 1, 1))[0].shape == (5, 3, 3)
 
 
 def test_kernels_png(env, tmp_path):

@@ -18,9 +18,9 @@ from .base import (
     LabelTable,
     LidarDataset,
     count_voxels,
-    default_palette,
 )
 from .nuscenes import NUSCENES_INFO, NuScenes
+from .palette import default_palette
 from .pandaset import PANDASET_INFO, PandaSet
 from .semantickitti import SEMANTICKITTI_INFO, SEMANTICKITTI_TABLE, KittiLayoutDataset, SemanticKITTI
 from .simulator import SYNTHETIC_TABLE, simulate_frame, simulate_scan, synthetic_info

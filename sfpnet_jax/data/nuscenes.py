@@ -61,12 +61,12 @@ from .base import (
     LabelTable,
     LidarDataset,
     check_feature_columns,
-    default_palette,
     layout_error,
     read_records,
     records_in,
     select_features,
 )
+from .palette import default_palette
 
 NUSCENES_CLASSES = (
     "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian",

@@ -94,9 +94,9 @@ from .base import (
     LabelTable,
     LidarDataset,
     check_feature_columns,
-    default_palette,
     layout_error,
 )
+from .palette import default_palette
 from ..errors import UserInputError
 
 PANDASET_CLASSES = (

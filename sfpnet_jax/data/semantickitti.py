@@ -38,12 +38,12 @@ from .base import (
     LabelTable,
     LidarDataset,
     check_feature_columns,
-    default_palette,
     layout_error,
     read_records,
     records_in,
     select_features,
 )
+from .palette import default_palette
 
 SEMANTICKITTI_CLASSES = (
     "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",

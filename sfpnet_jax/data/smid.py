@@ -21,7 +21,8 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from .base import IGNORE_LABEL, DatasetInfo, LabelEntry, LabelTable, default_palette
+from .base import IGNORE_LABEL, DatasetInfo, LabelEntry, LabelTable
+from .palette import default_palette
 from .semantickitti import KittiLayoutDataset
 
 SMID_CLASSES = (

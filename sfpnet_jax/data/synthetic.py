@@ -39,7 +39,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .base import DatasetError, LabelTable, default_palette, layout_error
+from .base import DatasetError, LabelTable, layout_error
+from .palette import default_palette
 from .semantickitti import KittiLayoutDataset
 from .simulator import (
     LIDARS,

@@ -4,8 +4,9 @@ Every function takes plain arrays and returns a :class:`matplotlib.figure.Figure
 size is exactly ``size = (width, height)`` (text scaled by ``dpi``), or with ``size=None`` the
 layout's :func:`default_size` scaled by ``dpi / 100`` (the same picture at a higher
 resolution); :func:`save_figure` writes it uncropped, so the PNG has that many pixels. Nothing here knows about datasets, checkpoints or the
-command line (see :mod:`sfpnet_jax.viz` for the model-side analysis and
-``experiments/visualize.py`` for the CLI).
+command line. The numbers drawn come from :mod:`sfpnet_jax.viz.analysis` (pure NumPy, re-exported
+here: kernel spread and radial profile, gate names, view extent, perspective projection); the
+model-side analysis is :mod:`sfpnet_jax.viz`, the CLI ``experiments/visualize.py``.
 
 Figures:
 
@@ -23,6 +24,9 @@ import os
 from typing import Sequence
 
 import numpy as np
+
+from .analysis import (auto_extent, embed_dilated, gate_names, kernel_spread,  # noqa: F401  (re-exported)
+                       perspective_project, radial_profile, uniform_spread)
 
 IGNORE_RGB = (0.86, 0.86, 0.86)     # ignored / unlabelled points
 CORRECT_RGB = (0.55, 0.55, 0.55)
@@ -113,14 +117,6 @@ def _label_colors(labels: np.ndarray, palette_rgb: np.ndarray, ignore_label: int
     return out
 
 
-def auto_extent(xy: np.ndarray, percentile: float = 98.0, minimum: float = 5.0) -> float:
-    """Half-width (metres) of a square view around the sensor holding most points."""
-    if xy.size == 0:
-        return 50.0
-    r = np.hypot(xy[:, 0], xy[:, 1])
-    return max(float(np.percentile(r, percentile)), minimum)
-
-
 def _bev_axes(ax, extent: float, center=(0.0, 0.0), dark: bool = True, labels: bool = True):
     cx, cy = center
     ax.set_xlim(cx - extent, cx + extent)
@@ -144,38 +140,6 @@ def _point_size(n: int, area_px: float, base: float = 1.0) -> float:
 # Kernels
 
 
-def embed_dilated(cube: np.ndarray, dilation: Sequence[int] = (1, 1, 1)) -> tuple[np.ndarray, np.ndarray]:
-    """Place the taps of a ``(k0, k1, k2)`` kernel at their spatial offsets (``d * i``).
-
-    Returns ``(values, filled)`` on the grid of the kernel's footprint ``(k - 1) * d + 1``.
-    """
-    cube = np.asarray(cube, np.float32)
-    d = tuple(int(x) for x in dilation)
-    shape = tuple((k - 1) * di + 1 for k, di in zip(cube.shape, d))
-    values = np.zeros(shape, np.float32)
-    filled = np.zeros(shape, bool)
-    sl = tuple(slice(0, None, di) for di in d)
-    values[sl] = cube
-    filled[sl] = True
-    return values, filled
-
-
-def kernel_spread(cube: np.ndarray, dilation: Sequence[int] = (1, 1, 1)) -> float:
-    """Root-mean-square tap distance from the kernel centre, weighted by magnitude, in voxels of
-    the level: small = local, large = long range (compare with :func:`uniform_spread`)."""
-    cube = np.abs(np.asarray(cube, np.float64))
-    grids = np.meshgrid(*[(np.arange(k) - k // 2) * int(d) for k, d in zip(cube.shape, dilation)],
-                        indexing="ij")
-    r2 = sum(g.astype(np.float64) ** 2 for g in grids)
-    w = cube.sum()
-    return float(np.sqrt((cube * r2).sum() / w)) if w > 0 else 0.0
-
-
-def uniform_spread(shape: Sequence[int], dilation: Sequence[int] = (1, 1, 1)) -> float:
-    """:func:`kernel_spread` of a kernel with equal weight on every tap."""
-    return kernel_spread(np.ones(tuple(shape)), dilation)
-
-
 def _spaced_corners(n: int, fill: float = 0.78) -> np.ndarray:
     """Corner coordinates of a 2n-1 cell grid whose even cells are cubes of width ``fill``
     centred on 0..n-1 and whose odd cells are the gaps between them."""
@@ -184,18 +148,6 @@ def _spaced_corners(n: int, fill: float = 0.78) -> np.ndarray:
     c[0::2] = np.arange(n) - h
     c[1::2] = np.arange(n) + h
     return c
-
-
-def radial_profile(cube: np.ndarray, dilation: Sequence[int] = (1, 1, 1)) -> tuple[np.ndarray, np.ndarray]:
-    """Mean magnitude per ring of taps at Chebyshev distance r (0 = centre) from the kernel
-    centre: ``(r in voxels of the level (dilation applied), mean |W| of the ring / mean |W|)``."""
-    cube = np.abs(np.asarray(cube, np.float64))
-    idx = np.meshgrid(*[np.abs(np.arange(k) - k // 2) for k in cube.shape], indexing="ij")
-    ring = np.maximum.reduce(idx)
-    rings = np.arange(int(ring.max()) + 1)
-    prof = np.array([cube[ring == r].mean() for r in rings])
-    mean = cube.mean()
-    return rings * max(int(d) for d in dilation), (prof / mean if mean > 0 else prof)
 
 
 def draw_kernel_cube(ax, cube: np.ndarray, dilation: Sequence[int] = (1, 1, 1), *,
@@ -328,11 +280,6 @@ def kernel_grid_figure(
 
 # --------------------------------------------------------------------------------------------
 # Gates
-
-
-def gate_names(num_focal: int, has_global: bool = True, kernel_sizes: Sequence[str] | None = None) -> list[str]:
-    names = [f"focal {l + 1}" + (f" ({kernel_sizes[l]})" if kernel_sizes else "") for l in range(num_focal)]
-    return names + (["global"] if has_global else [])
 
 
 def _gate_palette(names: Sequence[str]) -> list[str]:
@@ -592,30 +539,6 @@ def correlation_figure(
 # Predictions
 
 
-def perspective_project(xyz: np.ndarray, *, target=(0.0, 0.0, 0.0), distance: float = 40.0,
-                        azimuth: float = -135.0, elevation: float = 30.0, fov: float = 60.0,
-                        near: float = 0.5):
-    """Pinhole projection from a camera ``distance`` metres from ``target`` at ``azimuth`` /
-    ``elevation`` degrees, looking at it. Returns ``(uv [P, 2], depth [P], visible [P])`` with
-    ``uv`` in units of the half field of view (visible points inside [-1, 1]^2)."""
-    xyz = np.asarray(xyz, np.float64)
-    t = np.asarray(target, np.float64)
-    az, el = np.deg2rad(azimuth), np.deg2rad(elevation)
-    eye = t + distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    fwd = t - eye
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= max(np.linalg.norm(right), 1e-9)
-    up = np.cross(right, fwd)
-    p = xyz - eye
-    x, y, z = p @ right, p @ up, p @ fwd
-    f = 1.0 / np.tan(np.deg2rad(fov) / 2.0)
-    zz = np.maximum(z, near)
-    uv = np.stack([f * x / zz, f * y / zz], 1)
-    visible = (z > near) & (np.abs(uv) <= 1.05).all(1)
-    return uv.astype(np.float32), z.astype(np.float32), visible
-
-
 def _draw_points_3d(ax, xyz: np.ndarray, colors: np.ndarray, view: dict, panel_px: float) -> None:
     uv, depth, vis = perspective_project(xyz, **view)
     uv, depth, col = uv[vis], depth[vis], colors[vis]
@@ -759,22 +682,15 @@ def label_distribution_figure(
 
 
 __all__ = [
-    "auto_extent",
     "correlation_figure",
     "default_size",
     "draw_kernel_cube",
-    "embed_dilated",
     "figure_size_px",
-    "gate_names",
     "gates_bev_figure",
     "gates_hist_figure",
     "kernel_grid_figure",
-    "kernel_spread",
     "label_distribution_figure",
     "new_figure",
-    "perspective_project",
-    "radial_profile",
     "predictions_figure",
     "save_figure",
-    "uniform_spread",
 ]

@@ -21,7 +21,8 @@ import dataclasses
 
 import numpy as np
 
-from ..base import IGNORE_LABEL, DatasetInfo, Frame, LabelEntry, LabelTable, default_palette
+from ..base import IGNORE_LABEL, DatasetInfo, Frame, LabelEntry, LabelTable
+from ..palette import default_palette
 from .geometry import Scene, SceneBuilder, cast_rays
 from .patterns import LIDARS, LidarSpec, ray_directions
 from .scenes import RAW, SCENES, make_scene
