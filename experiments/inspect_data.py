@@ -8,40 +8,49 @@ Prints the number of frames, labelled points, points and voxels per frame
 the per-class point histogram. ``--render PATH`` writes a bird's-eye-view
 PNG of frame ``--frame`` coloured by label. Default dataset: synthetic (no
 data root needed; a small set is generated into the cache on first use).
-Statistics use at most ``--max_frames`` evenly spaced frames (0 = all).
+Statistics use at most ``--max_frames`` evenly spaced frames (0 = all). Points with NaN/inf
+coordinates or features are counted and listed per frame.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
 import numpy as np
+from absl import flags
 
+from sfpnet_jax.cli import UsageError, parse_flags
 from sfpnet_jax.data import DATASET_NAMES, count_voxels, get_dataset
 from sfpnet_jax.data.render import render_bev
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.inspect_data", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--dataset", default="synthetic", help=f"one of {DATASET_NAMES}")
-    p.add_argument("--data_root", default=None)
-    p.add_argument("--split", default="train")
-    p.add_argument("--voxel_size", type=float, default=None, help="default: the dataset's")
-    p.add_argument("--render", default=None, metavar="PATH", help="write a BEV PNG of one frame")
-    p.add_argument("--frame", type=int, default=0, help="frame index to render")
-    p.add_argument("--extent", type=float, default=None, help="render half-width in metres")
-    p.add_argument("--max_frames", type=int, default=500, help="frames used for statistics (0 = all)")
-    p.add_argument("--on_bad_frame", choices=("raise", "skip"), default="raise")
+def define_flags(fv: flags.FlagValues) -> None:
+    flags.DEFINE_string("dataset", "synthetic", f"one of {DATASET_NAMES}", flag_values=fv)
+    flags.DEFINE_string("data_root", None, "the dataset's root folder", flag_values=fv)
+    flags.DEFINE_string("split", "train", "train | val | test | all (readers may offer more)", flag_values=fv)
+    flags.DEFINE_float("voxel_size", None, "default: the dataset's", flag_values=fv)
+    flags.DEFINE_string("render", None, "write a BEV PNG of one frame to this path", flag_values=fv)
+    flags.DEFINE_integer("frame", 0, "frame index to render", flag_values=fv)
+    flags.DEFINE_float("extent", None, "render half-width in metres", flag_values=fv)
+    flags.DEFINE_integer("max_frames", 500, "frames used for statistics (0 = all)", flag_values=fv)
+    flags.DEFINE_enum("on_bad_frame", "raise", ("raise", "skip"), "what a bad frame does", flag_values=fv)
     # dataset-specific
-    p.add_argument("--version", default=None, help="nuScenes version folder (default: detected)")
-    p.add_argument("--lidar", default=None, help="synthetic: spinning | solid_state | hybrid_solid")
-    p.add_argument("--num_frames", type=int, default=64, help="synthetic without data_root: frames")
-    p.add_argument("--seed", type=int, default=0, help="synthetic without data_root: seed")
-    p.add_argument("--scene", default="street", help="synthetic without data_root: street | industrial | mixed")
-    return p.parse_args(argv)
+    flags.DEFINE_string("version", None, "nuScenes version folder (default: detected)", flag_values=fv)
+    flags.DEFINE_string("lidar", None, "synthetic: spinning | solid_state | hybrid_solid", flag_values=fv)
+    flags.DEFINE_integer("num_frames", 64, "synthetic without data_root: frames", flag_values=fv)
+    flags.DEFINE_integer("seed", 0, "synthetic without data_root: seed", flag_values=fv)
+    flags.DEFINE_string("scene", "street", "synthetic without data_root: street | industrial | mixed",
+                        flag_values=fv)
+
+
+def parse_args(argv=None) -> flags.FlagValues:
+    fv = flags.FlagValues()
+    define_flags(fv)
+    rest = parse_flags(fv, sys.argv[1:] if argv is None else argv, doc=__doc__)
+    if rest:
+        raise UsageError(f"unexpected arguments {rest}")
+    return fv
 
 
 def _summary(v):
@@ -49,7 +58,8 @@ def _summary(v):
     return f"min {v.min():,.0f}  median {np.median(v):,.0f}  max {v.max():,.0f}"
 
 
-def inspect(ds, voxel_size: float, max_frames: int = 500, out=sys.stdout) -> dict:
+def inspect(ds, voxel_size: float, max_frames: int = 500, out=None) -> dict:
+    out = out or sys.stdout
     n = len(ds)
     idx = np.arange(n) if not max_frames or max_frames >= n else np.unique(
         np.linspace(0, n - 1, max_frames).round().astype(int))
@@ -58,11 +68,16 @@ def inspect(ds, voxel_size: float, max_frames: int = 500, out=sys.stdout) -> dic
     n_ignore = 0
     pts, vox = [], []
     labelled_frames = 0
+    nonfinite: list[tuple[str, int, int]] = []   # (frame id, points with NaN/inf, of them in xyz)
     t0 = time.perf_counter()
     for i in idx:
         f = ds[int(i)]
         pts.append(f.num_points)
-        vox.append(count_voxels(f.xyz, voxel_size))
+        finite = np.isfinite(f.points).all(axis=1)
+        if not finite.all():
+            nonfinite.append((f.frame_id, int((~finite).sum()),
+                              int((~np.isfinite(f.xyz)).any(axis=1).sum())))
+        vox.append(count_voxels(f.xyz[finite], voxel_size))
         if f.labels is not None:
             labelled_frames += 1
             ign = f.labels == info.ignore_label
@@ -77,6 +92,15 @@ def inspect(ds, voxel_size: float, max_frames: int = 500, out=sys.stdout) -> dic
     if getattr(ds, "skipped", None):
         p(f"skipped bad frames: {len(ds.skipped)}; first: {ds.skipped[0][0]}: {ds.skipped[0][1]}")
     p(f"points per frame:  {_summary(pts)}")
+    if nonfinite:
+        p(f"NaN/inf points: {sum(n for _, n, _ in nonfinite):,} in {len(nonfinite)} of {len(idx)} frames "
+          "(voxel counts below leave them out):")
+        for fid, n, nxyz in nonfinite[:20]:
+            p(f"  {fid}: {n:,} points ({nxyz:,} in xyz)")
+        if len(nonfinite) > 20:
+            p(f"  ... and {len(nonfinite) - 20} more frames")
+    else:
+        p("NaN/inf points: none")
     p(f"voxels per frame at {voxel_size:g} m:  {_summary(vox)}")
     total = int(hist.sum())
     if labelled_frames:
@@ -99,6 +123,7 @@ def inspect(ds, voxel_size: float, max_frames: int = 500, out=sys.stdout) -> dic
         "class_hist": hist.tolist(),
         "ignored": n_ignore,
         "labelled_points": total,
+        "nonfinite": {fid: n for fid, n, _ in nonfinite},
     }
 
 
@@ -130,6 +155,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import app_run
 
-    sys.exit(run(main))
+    app_run(main)

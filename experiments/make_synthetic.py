@@ -11,31 +11,40 @@ labels/NNNNNN.label (uint32 raw id | instance << 16), plus OUT/synthetic.json
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 import time
 
+from absl import flags
+
+from sfpnet_jax.cli import UsageError, parse_flags
 from sfpnet_jax.data.simulator import LIDARS, SCENES
 from sfpnet_jax.data.synthetic import META_NAME, write_synthetic
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.make_synthetic", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--lidar", choices=tuple(LIDARS), default="spinning", help="scan pattern")
-    p.add_argument("--frames", type=int, default=64, help="labelled frames (train + val)")
-    p.add_argument("--out", required=True, help="output root (must not exist unless --overwrite)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--scene", choices=SCENES + ("mixed",), default="street")
-    p.add_argument("--val_fraction", type=float, default=0.2)
-    p.add_argument("--test_frames", type=int, default=0, help="extra labelled frames in sequence 02")
-    p.add_argument("--frames_per_scene", type=int, default=1,
-                   help="consecutive frames per scene (sensor drives 1 m per frame)")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--quiet", action="store_true")
-    return p.parse_args(argv)
+def define_flags(fv: flags.FlagValues) -> None:
+    flags.DEFINE_enum("lidar", "spinning", tuple(LIDARS), "scan pattern", flag_values=fv)
+    flags.DEFINE_integer("frames", 64, "labelled frames (train + val)", flag_values=fv)
+    flags.DEFINE_string("out", None, "output root (must not exist unless --overwrite)", required=True,
+                        flag_values=fv)
+    flags.DEFINE_integer("seed", 0, "simulator seed", flag_values=fv)
+    flags.DEFINE_enum("scene", "street", SCENES + ("mixed",), "scene kind", flag_values=fv)
+    flags.DEFINE_float("val_fraction", 0.2, "fraction of the frames in the val split", flag_values=fv)
+    flags.DEFINE_integer("test_frames", 0, "extra labelled frames in sequence 02", flag_values=fv)
+    flags.DEFINE_integer("frames_per_scene", 1, "consecutive frames per scene (sensor drives 1 m per frame)",
+                         flag_values=fv)
+    flags.DEFINE_bool("overwrite", False, "replace an existing output root", flag_values=fv)
+    flags.DEFINE_bool("quiet", False, "no progress lines", flag_values=fv)
+
+
+def parse_args(argv=None) -> flags.FlagValues:
+    fv = flags.FlagValues()
+    define_flags(fv)
+    rest = parse_flags(fv, sys.argv[1:] if argv is None else argv, doc=__doc__)
+    if rest:
+        raise UsageError(f"unexpected arguments {rest}")
+    return fv
 
 
 def main(argv=None) -> int:
@@ -54,6 +63,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import app_run
 
-    sys.exit(run(main))
+    app_run(main)

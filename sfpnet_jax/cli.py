@@ -1,8 +1,18 @@
 """Entry-point wrapper shared by the commands (``experiments/*.py``, ``scripts/*.py``).
 
-    if __name__ == "__main__":
+    if __name__ == "__main__":          # an absl command (experiments/*.py)
+        from sfpnet_jax.cli import app_run
+        app_run(main)
+
+    if __name__ == "__main__":          # a plain argparse script
         from sfpnet_jax.cli import run
         sys.exit(run(main))
+
+:func:`app_run` starts the program with ``absl.app.run`` (absl logging, ``app.call_after_init``
+hooks) and calls ``main(argv)`` with the arguments after the program name; ``main`` parses them
+into its own ``absl.flags.FlagValues`` (:func:`parse_flags`), so commands can also be called
+in-process as ``main(["--flag=value", ...])``. Bad flags (unknown, malformed, a bad
+``--config.*`` override) raise :class:`UsageError`.
 
 Errors the library raises on purpose for bad input (:class:`~sfpnet_jax.errors.UserInputError`
 and its subclasses: ``DatasetError``, whose message already carries the expected layout
@@ -15,11 +25,15 @@ traceback. Every other exception propagates unchanged, traceback included: it is
 from __future__ import annotations
 
 import sys
-from typing import Callable, TextIO
+from typing import Callable, Sequence, TextIO
 
 from sfpnet_jax.errors import UserInputError
 
 USAGE_EXIT_CODE = 2
+
+
+class UsageError(UserInputError):
+    """Bad command-line flags (unknown flag, malformed value, bad ``--config.*`` override)."""
 
 
 def format_error(message: str) -> str:
@@ -51,3 +65,39 @@ def run(main: Callable[[], int | None], stderr: TextIO | None = None) -> int:
             return USAGE_EXIT_CODE
         raise
     return 0 if code is None else int(code)
+
+
+HELP_FLAGS = ("-h", "--help", "--helpshort", "--helpfull", "-?")
+
+
+def parse_flags(flag_values, argv: Sequence[str], *, doc: str = "", prog: str = "") -> list[str]:
+    """Parse ``argv`` (without the program name) into ``flag_values``; returns the positional
+    arguments. ``--help`` prints ``doc`` and the flags and exits 0; a flag error, including
+    errors of ``ml_collections`` config overrides, raises :class:`UsageError`."""
+    from absl import flags
+
+    argv = list(argv)
+    if any(a in HELP_FLAGS for a in argv):
+        print((doc.strip() + "\n\n" if doc else "") + "flags:\n" + flag_values.get_help())
+        raise SystemExit(0)
+    try:
+        rest = flag_values([prog or sys.argv[0]] + argv)
+    except flags.Error as e:
+        raise UsageError(str(e)) from None
+    except AttributeError as e:  # config_flags: an override of a field the config does not have
+        raise UsageError(f"--config: no such field {e.args[0] if e.args else e}") from None
+    except OSError as e:  # config_flags: a --config file that does not load
+        raise UsageError(str(e)) from None
+    return rest[1:]
+
+
+def app_run(main: Callable[[list[str]], int | None]) -> None:
+    """``absl.app.run`` for a command whose ``main(argv)`` parses its own flags (see module doc):
+    user-input and flag errors print ``error: ...`` and exit with code 2, without a traceback."""
+    from absl import app, flags
+
+    def flags_parser(argv: list[str]) -> list[str]:
+        flags.FLAGS(argv[:1])  # absl's own flags keep their defaults; main parses the rest
+        return argv
+
+    app.run(lambda argv: run(lambda: main(argv[1:])), flags_parser=flags_parser)

@@ -72,3 +72,20 @@ def test_get_info():
     for name in ("semantickitti", "nuscenes", "pandaset", "smid", "synthetic"):
         info = get_info(name)
         assert len(info.palette) == info.num_classes
+
+
+def test_inspect_reports_nonfinite_points(tmp_path, capsys):
+    from experiments import inspect_data, make_synthetic
+
+    root = tmp_path / "synth"
+    make_synthetic.main(["--frames", "3", "--out", str(root), "--quiet"])
+    scan = sorted((root / "sequences" / "00" / "velodyne").glob("*.bin"))[1]
+    pts = np.fromfile(scan, np.float32).reshape(-1, 4)
+    pts[:3, 0] = np.nan
+    pts[5, 3] = np.inf
+    pts.tofile(scan)
+    capsys.readouterr()
+    assert inspect_data.main(["--data_root", str(root), "--split", "train", "--voxel_size", "0.1"]) == 0
+    out = capsys.readouterr().out
+    assert "NaN/inf points: 4 in 1 of 2 frames" in out, out
+    assert "seq00/000001: 4 points (3 in xyz)" in out
