@@ -85,7 +85,8 @@ def parse_flags(flag_values, argv: Sequence[str], *, doc: str = "", prog: str = 
     except flags.Error as e:
         raise UsageError(str(e)) from None
     except AttributeError as e:  # config_flags: an override of a field the config does not have
-        raise UsageError(f"--config: no such field {e.args[0] if e.args else e}") from None
+        name = str(e.args[0] if e.args else e).strip("'\"")
+        raise UsageError(f"--config: no such field '{name}'") from None
     except OSError as e:  # config_flags: a --config file that does not load
         raise UsageError(str(e)) from None
     return rest[1:]

@@ -224,8 +224,8 @@ def test_progress_bar_tty_uses_carriage_return() -> None:
         t[0] += 1.0
         bar.update(step, loss=0.5)
     bar.close()
-    out = buf.getvalue()
-    assert out.count("\r") == 3 and out.endswith("\n") and out.count("\n") == 1
+    out = buf.getvalue()  # a tqdm bar, rewritten in place, ended by close()
+    assert "\r" in out and "3/3" in out and "loss=0.5" in out and out.endswith("\n")
 
 
 def test_progress_bar_resume_start_step() -> None:

@@ -221,13 +221,13 @@ def format_progress_line(
 
 
 class ProgressBar:
-    """Plain-text progress reporting for a training loop.
+    """Progress of a training loop: a ``tqdm`` bar on a terminal, plain lines elsewhere.
 
-    Non-TTY streams: one line every ``print_every`` steps and at ``total``.
-    TTY streams: the same line rewritten in place with ``\\r`` (at most every
-    ``min_interval_s`` seconds, plus always at ``total``); :meth:`close` ends
-    the line.  Rates are measured from construction (``start_step`` supports
-    resuming), so the first line includes jit-compilation time.
+    TTY streams: a ``tqdm`` bar (its own rate and ETA; loss, lr and frames/s as postfix),
+    redrawn at most every ``min_interval_s`` seconds; :meth:`close` ends it. Non-TTY streams
+    (logs, CI): one :func:`format_progress_line` every ``print_every`` steps and at ``total``.
+    Rates are measured from construction (``start_step`` supports resuming), so the first line
+    includes jit-compilation time.
     """
 
     def __init__(
@@ -249,14 +249,17 @@ class ProgressBar:
             isatty = getattr(self.stream, "isatty", None)
             is_tty = bool(isatty()) if callable(isatty) else False
         self.is_tty = is_tty
-        self.min_interval_s = float(min_interval_s)
         self._clock = clock
         self._t0 = clock()
         self._frames = 0
         self._have_frames = False
-        self._last_draw = -math.inf
-        self._last_len = 0
-        self._dirty = False
+        self._step = self.start_step
+        self._bar = None
+        if is_tty:
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=self.total, initial=self.start_step, file=self.stream, unit="step",
+                             mininterval=float(min_interval_s), dynamic_ncols=True, leave=True)
 
     def update(
         self,
@@ -271,35 +274,31 @@ class ProgressBar:
         if frames is not None:
             self._frames += int(frames)
             self._have_frames = True
-        now = self._clock()
-        last = step >= self.total
-        if self.is_tty:
-            if not last and now - self._last_draw < self.min_interval_s:
-                return
-        elif not last and step % self.print_every != 0:
-            return
-        elapsed = now - self._t0
+        elapsed = self._clock() - self._t0
         fps = self._frames / elapsed if self._have_frames and elapsed > 0 else None
+        if self._bar is not None:
+            post = {k: f"{v:.4g}" for k, v in (("loss", loss), ("lr", lr), ("frames/s", fps)) if v is not None}
+            post.update({k: f"{float(v):.4g}" for k, v in (extra or {}).items()})
+            self._bar.set_postfix(post, refresh=False)
+            self._bar.update(step - self._step)
+            self._step = step
+            return
+        self._step = step
+        if step < self.total and step % self.print_every != 0:
+            return
         line = format_progress_line(
             step=step, total=self.total, elapsed=elapsed,
             steps_done=step - self.start_step, loss=loss, lr=lr,
             frames_per_s=fps, extra=extra,
         )
-        if self.is_tty:
-            self.stream.write("\r" + line.ljust(self._last_len))
-            self._last_len = len(line)
-            self._dirty = True
-        else:
-            self.stream.write(line + "\n")
+        self.stream.write(line + "\n")
         self.stream.flush()
-        self._last_draw = now
 
     def close(self) -> None:
-        """Terminate the in-place line (TTY only)."""
-        if self.is_tty and self._dirty:
-            self.stream.write("\n")
-            self.stream.flush()
-            self._dirty = False
+        """End the bar (TTY only)."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
 
 
 def summary(
