@@ -2,6 +2,12 @@
 
     python -m experiments.ablate [--dataset=synthetic] [--data_root=DIR] [--seeds=3] [--workdir=W]
            [--variants=optimal,focal_minus1,no_global_pool,no_sfp] [--tta=1] [--config.field=value ...]
+    python -m experiments.ablate --config=experiments/configs/ablate.py:nuscenes --data_root=DIR \
+           --config.ablation.seeds=2
+
+The defaults are ``experiments/configs/ablate.py`` (``--dataset=NAME`` without ``--config``
+selects ``ablate.py:NAME``); ``--seeds``/``--variants``/``--tta`` are shorthands for
+``--config.ablation.*``.
 
 Variants (only :class:`~sfpnet_jax.model.sfpnet.Switches` differ, so they share one compiled
 step): ``optimal`` = all focal levels + global pooling; ``focal_minus1`` = one focal level
@@ -13,7 +19,7 @@ all entries see the same batches and dropout key. Checkpoints hold the stacked s
 Writes ``W/ablation.json`` and ``W/ablation.png`` and prints the table in the paper's layout:
 variant, mIoU mean +- std over seeds, change against the optimal design (and the paper's).
 
-Defaults for ``--dataset=synthetic`` (so that 12 entries finish on a shared 2-core CPU in
+Defaults for ``--dataset=synthetic`` (``experiments/configs/ablate.py``; so that 12 entries finish on a shared 2-core CPU in
 ~10 minutes): a small SFPNet (m=8, 3 U-Net levels of 8/12/16 channels, 1 block per level, 3
 focal levels) and ``num_train_steps=30``; any ``--config.*`` given overrides them, e.g. the
 synthetic config's own model: ``--config.model.m=16 --config.model.layers='(16,24,32,48,48)'
@@ -22,18 +28,19 @@ synthetic config's own model: ``--config.model.m=16 --config.model.layers='(16,2
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
-import sys
 import time
 
 import numpy as np
+from absl import flags
 
 from experiments import common, variants
-
-SYNTHETIC_DEFAULTS = {"num_train_steps": 30, "checkpoint_every_steps": 10}
-SYNTHETIC_MODEL = {"m": 8, "layers": (8, 12, 16), "block_reps": 1, "unet_layers": (1, 2, 3)}
+from sfpnet_jax.train.config import jsonable
+from sfpnet_jax.train.evaluator import Evaluator
+from sfpnet_jax.train.loop import train_and_evaluate
+from sfpnet_jax.train.validate import validate_config
+from sfpnet_jax.train.variants import stacked_switches
 
 
 def format_ablation_table(rows: list[dict], vs: list[variants.Variant], focal_level: int, title: str) -> str:
@@ -101,11 +108,14 @@ def run_ablation(config, workdir: str | pathlib.Path, *, seeds: int = 3, names: 
         print(f"{len(entries)} entries ({len(vs)} variants x {seeds} seeds) in one vmapped program: "
               + ", ".join(e.name for e in entries), flush=True)
     t0 = time.perf_counter()
-    res = variants.train_stacked(config, workdir, entries, quiet=quiet, stop_after=stop_after, mesh=mesh)
+    res = train_and_evaluate(config, workdir, entries=entries, validate=False, quiet=quiet,
+                             stop_after=stop_after, mesh=mesh)
     t1 = time.perf_counter()
     val_ds = common.make_dataset(config, config.val_split)
-    results = variants.evaluate_stacked(config, model_cfg, res.state, entries, val_ds, votes=votes,
-                                        max_frames=int(config.eval_max_frames), mesh=mesh)
+    evaluator = Evaluator(config, model_cfg, mesh, vmapped=True)
+    results = evaluator.evaluate({"params": res.state.params, "batch_stats": res.state.batch_stats}, val_ds,
+                                 switches=stacked_switches(entries, model_cfg.focal_level), votes=votes,
+                                 max_frames=int(config.eval_max_frames))
     t2 = time.perf_counter()
     rows = variants.summarize(entries, results, vs)
     title = (f"Ablation on {info.name} {config.val_split} ({len(val_ds)} frames), {res.steps}/{res.total_steps} "
@@ -127,7 +137,7 @@ def run_ablation(config, workdir: str | pathlib.Path, *, seeds: int = 3, names: 
                      "eval": t2 - t1, "total": t2 - t0},
         "resumed_from": res.resumed_from, "compiled_train_shapes": res.compiled_shapes, "table": table,
     }
-    (workdir / "ablation.json").write_text(json.dumps(variants.jsonable(payload), indent=1))
+    (workdir / "ablation.json").write_text(json.dumps(jsonable(payload), indent=1))
     plot_ablation(rows, vs, model_cfg.focal_level, workdir / "ablation.png", title.split(",")[0])
     if not quiet:
         print("\n" + table)
@@ -139,44 +149,48 @@ def run_ablation(config, workdir: str | pathlib.Path, *, seeds: int = 3, names: 
     return payload
 
 
+def define_flags(fv: flags.FlagValues) -> None:
+    flags.DEFINE_string("dataset", "synthetic", "without --config: experiments/configs/ablate.py:<dataset>",
+                        flag_values=fv)
+    flags.DEFINE_string("data_root", None, "the dataset's root folder (config.data_root)", flag_values=fv)
+    flags.DEFINE_string("workdir", None, "default: runs/ablate_<dataset>", flag_values=fv)
+    flags.DEFINE_integer("num_devices", None, "default: all local devices", flag_values=fv)
+    flags.DEFINE_integer("seeds", None, "shorthand for --config.ablation.seeds", flag_values=fv)
+    flags.DEFINE_list("variants", None, "shorthand for --config.ablation.variants (comma-separated; the first "
+                      f"is the reference; from {', '.join(variants.BY_NAME)})", flag_values=fv)
+    flags.DEFINE_integer("tta", None, "shorthand for --config.ablation.tta", flag_values=fv)
+
+
+def _default_config(fv: flags.FlagValues) -> str:
+    common.config_file(fv.dataset)  # an unknown dataset fails here, naming the choices
+    return f"{common.config_file('ablate')}:{fv.dataset.lower().replace('-', '_').replace('.', '')}"
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    rest, overrides = common.split_config_args(argv)
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", default="synthetic")
-    ap.add_argument("--data_root", default=None)
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--workdir", default=None, help="default: runs/ablate_<dataset>")
-    ap.add_argument("--variants", default=",".join(v.name for v in variants.ABLATIONS),
-                    help="comma-separated; the first is the reference (default: %(default)s)")
-    ap.add_argument("--tta", type=int, default=1, help="test-time augmentation votes")
-    ap.add_argument("--num_devices", type=int, default=None)
-    args = ap.parse_args(rest)
-    config = common.load_config(args.dataset)
-    if config.dataset == "synthetic":
-        for k, v in SYNTHETIC_DEFAULTS.items():
-            config[k] = v
-        for k, v in SYNTHETIC_MODEL.items():
-            config.model[k] = v
-    common.apply_overrides(config, overrides)
+    args = common.parse_command_line(argv, define_flags, doc=__doc__, default_config=_default_config)
+    config = args.config
     if args.data_root:
         config.data_root = args.data_root
-    names = [n.strip() for n in args.variants.split(",") if n.strip()]
+    for name in ("seeds", "variants", "tta"):
+        if getattr(args, name) is not None:
+            config.ablation[name] = tuple(getattr(args, name)) if name == "variants" else getattr(args, name)
+    validate_config(config)
+    names = [n.strip() for n in config.ablation.variants if n.strip()]
     unknown = [n for n in names if n not in variants.BY_NAME]
     if unknown:
         common.die(f"unknown variant(s) {unknown}; choose from {sorted(variants.BY_NAME)}")
-    if args.seeds < 1:
-        common.die("--seeds must be >= 1")
+    if int(config.ablation.seeds) < 1:
+        common.die(f"config.ablation.seeds={config.ablation.seeds}: must be >= 1")
     from experiments.train import enable_compilation_cache
     from sfpnet_jax.train.parallel import make_mesh
 
     enable_compilation_cache()
-    run_ablation(config, args.workdir or f"runs/ablate_{config.dataset}", seeds=args.seeds, names=names,
-                 votes=args.tta, mesh=make_mesh(args.num_devices))
+    run_ablation(config, args.workdir or f"runs/ablate_{config.dataset}", seeds=int(config.ablation.seeds),
+                 names=names, votes=int(config.ablation.tta), mesh=make_mesh(args.num_devices))
     return 0
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import app_run
 
-    sys.exit(run(main))
+    app_run(main)

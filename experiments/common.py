@@ -1,124 +1,107 @@
-"""Glue shared by the experiment commands: configs and overrides, datasets, model configs,
-workdirs and variables (trained checkpoints, converted or official weights)."""
+"""Glue shared by the experiment commands: configs and overrides, workdirs and variables
+(trained checkpoints, converted or official weights). Datasets and model configs from a config:
+:mod:`sfpnet_jax.train.config`."""
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import importlib
 import json
 import pathlib
+import re
 import sys
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import ml_collections
+from absl import flags
+from ml_collections import config_flags
 
-from sfpnet_jax.data import DatasetInfo, get_dataset, get_info
+from sfpnet_jax.cli import HELP_FLAGS, UsageError, parse_flags
 from sfpnet_jax.model.config import SFPNetConfig
-
-CONFIG_FILE = "config.json"
-
-
-def load_config(dataset: str) -> ml_collections.ConfigDict:
-    """The config of ``experiments/configs/<dataset>.py``."""
-    name = dataset.lower().replace("-", "_").replace(".", "")
-    try:
-        module = importlib.import_module(f"experiments.configs.{name}")
-    except ModuleNotFoundError:
-        known = sorted(p.stem for p in pathlib.Path(__file__).parent.joinpath("configs").glob("*.py")
-                       if p.stem not in ("__init__", "base"))
-        raise SystemExit(f"error: no config for --dataset={dataset!r}; choose from {', '.join(known)}")
-    return module.get_config()
+# The config -> dataset/model/JSON glue lives in the library; re-exported for the commands.
+from sfpnet_jax.train.config import (CONFIG_FILE, config_to_json, dataset_info, dataset_kwargs,  # noqa: F401
+                                     make_dataset, model_config, save_config)
+from sfpnet_jax.train.validate import validate_config
 
 
-def _parse_value(text: str, current: Any) -> Any:
-    if isinstance(current, str):
-        return text
-    try:
-        value = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        value = text
-    if isinstance(current, bool) and isinstance(value, int):
-        return bool(value)
-    if isinstance(current, float) and isinstance(value, int):
-        return float(value)
-    if isinstance(current, tuple) and isinstance(value, list):
-        return tuple(value)
-    return value
+CONFIG_DIR = pathlib.Path(__file__).resolve().parent / "configs"
+_NOT_CONFIGS = ("__init__", "base")
+_EXPERIMENT_CONFIGS = ("ablate", "generalize")   # not datasets
 
 
-def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str]) -> ml_collections.ConfigDict:
-    """Apply ``--config.a.b=value`` arguments (values parsed as Python literals)."""
-    for item in overrides:
-        if not item.startswith("--config."):
-            raise SystemExit(f"error: unknown argument {item!r}")
-        key, sep, text = item[len("--config."):].partition("=")
-        if not sep:
-            raise SystemExit(f"error: {item!r}: expected --config.field=value")
-        node = config
-        parts = key.split(".")
-        for p in parts[:-1]:
-            if p not in node:
-                raise SystemExit(f"error: --config.{key}: no field {p!r}")
-            node = node[p]
-        leaf = parts[-1]
-        current = node.get(leaf) if leaf in node else None
-        if leaf not in node and not isinstance(node, ml_collections.ConfigDict):
-            raise SystemExit(f"error: --config.{key}: no such field")
-        try:
-            with node.unlocked() if hasattr(node, "unlocked") else _null():
-                node[leaf] = _parse_value(text, current)
-        except (TypeError, ValueError) as e:
-            raise SystemExit(f"error: --config.{key}={text}: {e}")
-    return config
+def config_names() -> list[str]:
+    """The configs under ``experiments/configs`` (datasets and experiments)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.py") if p.stem not in _NOT_CONFIGS)
 
 
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
-
-
-def split_config_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
-    """Separate ``--config.*`` overrides from the other arguments."""
-    cfg = [a for a in argv if a.startswith("--config.")]
-    rest = [a for a in argv if not a.startswith("--config.")]
-    return rest, cfg
+def config_file(name: str) -> str:
+    """The path of ``experiments/configs/<name>.py`` (``--dataset=<name>`` without ``--config``)."""
+    stem = str(name).lower().replace("-", "_").replace(".", "")
+    path = CONFIG_DIR / f"{stem}.py"
+    if stem in _NOT_CONFIGS or not path.is_file():
+        choices = [n for n in config_names() if n not in _EXPERIMENT_CONFIGS]
+        raise UsageError(f"no config for --dataset={name!r}; choose from {', '.join(choices)}")
+    return str(path)
 
 
-def dataset_kwargs(config) -> dict:
-    return dict(config.dataset_kwargs) if "dataset_kwargs" in config else {}
+def load_config(name: str) -> ml_collections.ConfigDict:
+    """The config of ``experiments/configs/<name>.py`` (what ``--config=`` that file gives without
+    overrides; for programs and tests)."""
+    config_file(name)
+    stem = str(name).lower().replace("-", "_").replace(".", "")
+    return importlib.import_module(f"experiments.configs.{stem}").get_config()
 
 
-def dataset_info(config) -> DatasetInfo:
-    kw = dataset_kwargs(config)
-    info_kw = {k: kw[k] for k in ("lidar", "feature_columns") if k in kw}
-    return get_info(config.dataset, **info_kw)
+def define_config_flag(flag_values: flags.FlagValues, argv: Sequence[str], default: str | None) -> None:
+    """``--config`` (an ``ml_collections`` config file, overridable with ``--config.a.b=value``)."""
+    config_flags.DEFINE_config_file(
+        "config", default, "an experiments/configs/*.py file (default: from --dataset); override "
+        "fields with --config.<field>=<value>", flag_values=flag_values, lock_config=False,
+        sys_argv=["prog", *argv])
 
 
-def make_dataset(config, split: str):
-    return get_dataset(config.dataset, config.data_root or None, split, **dataset_kwargs(config))
+def parse_command_line(argv: Sequence[str] | None, define: Callable[[flags.FlagValues], None], *,
+                       doc: str = "", default_config: Callable[[flags.FlagValues], str] | None = None,
+                       positional: bool = False):
+    """The flags of one command invocation, parsed into a fresh ``absl.flags.FlagValues``.
+
+    ``define(fv)`` defines the command's flags. With ``default_config`` the command has a
+    ``--config`` flag (:func:`define_config_flag`); when the command line gives none,
+    ``default_config(flags)`` (the command's flags, pre-parsed) names the file, e.g. the config of
+    ``--dataset``. Returns the flags, or ``(flags, positional arguments)`` with ``positional``;
+    without it positional arguments are an error (:class:`~sfpnet_jax.cli.UsageError`).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    fv = flags.FlagValues()
+    define(fv)
+    if default_config is not None:
+        if not any(re.match(r"^--?config(=|$)", a) for a in argv) and not any(a in HELP_FLAGS for a in argv):
+            pre = flags.FlagValues()
+            define(pre)
+            parse_flags(pre, [a for a in argv if not re.match(r"^--?(no)?config\.", a)], doc=doc)  # noqa
+            argv = [f"--config={default_config(pre)}"] + argv
+        define_config_flag(fv, argv, None)
+    rest = parse_flags(fv, argv, doc=doc)
+    if positional:
+        return fv, rest
+    if rest:
+        raise UsageError(f"unexpected arguments {rest} (flags are --name=value)")
+    return fv
 
 
-def model_config(config, info: DatasetInfo | None = None) -> SFPNetConfig:
-    """The SFPNet config of an experiment (input channels and classes from the dataset)."""
-    info = info or dataset_info(config)
-    m = config.model.to_dict() if hasattr(config.model, "to_dict") else dict(config.model)
-    m["input_c"] = info.num_input_channels
-    m["classes"] = info.num_classes
-    m["compute_dtype"] = str(config.get("compute_dtype", "float32"))
-    return SFPNetConfig.from_official(m)
+def config_overrides(fv: flags.FlagValues) -> dict[str, Any]:
+    """The ``--config.a.b=value`` overrides given (flat ``{'a.b': value}``)."""
+    return dict(fv["config"].override_values) if "config" in fv else {}
 
 
-def config_to_json(config) -> str:
-    return json.dumps(config.to_dict(), indent=1, default=list)
-
-
-def save_config(workdir: pathlib.Path, config) -> None:
-    workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / CONFIG_FILE).write_text(config_to_json(config))
+def dataset_config_name(fv: flags.FlagValues) -> str:
+    """Default ``--config`` of a command: ``--dataset``, else the workdir's dataset, else synthetic."""
+    if getattr(fv, "dataset", None):
+        return config_file(fv.dataset)
+    workdir = getattr(fv, "workdir", None)
+    if workdir and (pathlib.Path(workdir) / CONFIG_FILE).exists():
+        return config_file(json.loads((pathlib.Path(workdir) / CONFIG_FILE).read_text()).get("dataset", "synthetic"))
+    return config_file("synthetic")
 
 
 def load_workdir_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
@@ -217,26 +200,37 @@ def asdict(cfg: SFPNetConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def add_model_source_args(ap) -> None:
-    """The arguments shared by commands that load a model and read a dataset."""
-    ap.add_argument("--workdir", help="a training workdir (latest checkpoint unless --checkpoint)")
-    ap.add_argument("--checkpoint", help="a checkpoint step folder or a converted-checkpoint folder")
-    ap.add_argument("--official", help="the authors' state_dict (.pth or .npz)")
-    ap.add_argument("--dataset", default=None, help="default: the workdir's dataset")
-    ap.add_argument("--data_root", default=None)
-    ap.add_argument("--tta", type=int, default=1, help="test-time augmentation votes (paper: 4)")
-    ap.add_argument("--max_frames", type=int, default=0)
+def define_model_source_flags(fv: flags.FlagValues) -> None:
+    """The flags shared by commands that load a model and read a dataset."""
+    flags.DEFINE_string("workdir", None, "a training workdir (latest checkpoint unless --checkpoint)", flag_values=fv)
+    flags.DEFINE_string("checkpoint", None, "a checkpoint step folder or a converted-checkpoint folder", flag_values=fv)
+    flags.DEFINE_string("official", None, "the authors' state_dict (.pth or .npz)", flag_values=fv)
+    flags.DEFINE_string("dataset", None, "default: the workdir's dataset", flag_values=fv)
+    flags.DEFINE_string("data_root", None, "the dataset's root folder", flag_values=fv)
+    flags.DEFINE_integer("tta", 1, "test-time augmentation votes (paper: 4)", flag_values=fv)
+    flags.DEFINE_integer("max_frames", 0, "frames read (0: all)", flag_values=fv)
 
 
-def model_and_config_from_args(args, overrides: Sequence[str]):
-    """``(config, model_cfg, variables)`` from :func:`add_model_source_args` arguments."""
-    config = load_workdir_config(args.workdir) if args.workdir else load_config(args.dataset or "synthetic")
-    if args.dataset and args.dataset != config.dataset:
-        config = load_config(args.dataset)
-    apply_overrides(config, overrides)
-    if args.data_root:
-        config.data_root = args.data_root
-    explicit = [o[len("--config.model."):].partition("=")[0] for o in overrides
-                if o.startswith("--config.model.")]
-    return load_variables(workdir=None if args.official else args.workdir, checkpoint=args.checkpoint,
-                          official=args.official, config=config, explicit_model_fields=explicit)
+def experiment_config(fv: flags.FlagValues) -> ml_collections.ConfigDict:
+    """The config of a model-loading command: ``--config`` (or ``--dataset``'s), except that a
+    ``--workdir`` without ``--config`` gives the workdir's config; ``--config.*`` overrides and
+    ``--data_root`` on top; validated for evaluation."""
+    given = fv["config"].present
+    config = fv.config
+    if fv.workdir and not given and (pathlib.Path(fv.workdir) / CONFIG_FILE).exists():
+        wd = load_workdir_config(fv.workdir)
+        if not fv.dataset or fv.dataset == wd.dataset:
+            config = wd
+            config.update_from_flattened_dict(config_overrides(fv))
+    if fv.data_root:
+        config.data_root = fv.data_root
+    validate_config(config, training=False)
+    return config
+
+
+def model_and_config_from_flags(fv: flags.FlagValues):
+    """``(config, model_cfg, variables)`` from :func:`define_model_source_flags` flags."""
+    config = experiment_config(fv)
+    explicit = [k[len("model."):] for k in config_overrides(fv) if k.startswith("model.")]
+    return load_variables(workdir=None if fv.official else fv.workdir, checkpoint=fv.checkpoint,
+                          official=fv.official, config=config, explicit_model_fields=explicit)

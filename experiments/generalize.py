@@ -13,24 +13,29 @@ Prints the train-pattern x test-pattern mIoU tables of both models and their dif
 ``W/generalize.json`` and the heat maps ``W/generalize.png``. Each training run checkpoints in
 ``W/train_<pattern>``; rerunning the same command resumes / only re-evaluates.
 
-Defaults (a shared 2-core CPU): the small model of ``experiments.ablate``, 30 steps and 40
-frames (32 train / 8 val) per pattern; ``--config.model.*`` selects another model.
+Defaults (a shared 2-core CPU): ``experiments/configs/generalize.py``, the small model of
+``ablate.py``, 30 steps and 40 frames (32 train / 8 val) per pattern; ``--steps``, ``--frames``
+and ``--patterns`` are shorthands for its fields, ``--config.model.*`` selects another model.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
-import sys
 import time
 
 import numpy as np
+from absl import flags
 
 from experiments import common, variants
 from sfpnet_jax.sparse.batch import ShapeStabilizer
+from sfpnet_jax.train.config import jsonable
+from sfpnet_jax.train.evaluator import Evaluator
+from sfpnet_jax.train.loop import StepCache, train_and_evaluate
+from sfpnet_jax.train.validate import validate_config
+from sfpnet_jax.train.variants import Entry, stacked_switches
 
-PATTERNS = ("spinning", "solid_state", "hybrid_solid")
+PATTERNS = ("spinning", "solid_state", "hybrid_solid")   # the simulator's scan patterns
 MODELS = (variants.OPTIMAL, variants.NO_SFP)
 MODEL_LABELS = {"optimal": "SFPNet", "no_sfp": "no SFP blocks"}
 
@@ -86,7 +91,7 @@ def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, qu
     workdir = pathlib.Path(workdir)
     common.save_config(workdir, config)
     mesh = mesh or make_mesh()
-    entries = [variants.Entry(v, 0) for v in MODELS]
+    entries = [Entry(v, 0) for v in MODELS]
     cfgs = {p: pattern_config(config, p) for p in patterns}
     infos = {p: common.dataset_info(c) for p, c in cfgs.items()}
     model_cfgs = {p: common.model_config(c, infos[p]) for p, c in cfgs.items()}
@@ -94,9 +99,10 @@ def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, qu
         raise SystemExit("error: the scan patterns need different model configs (classes/channels)")
     model_cfg = model_cfgs[patterns[0]]
     val = {p: common.make_dataset(cfgs[p], cfgs[p].val_split) for p in patterns}
-    steps = variants.StepCache()                       # one compiled step for all three trainings
+    steps = StepCache()                                # one compiled step for all three trainings
     train_shapes = ShapeStabilizer(infos[patterns[0]].ignore_label)
-    eval_shapes = ShapeStabilizer(infos[patterns[0]].ignore_label)
+    evaluator = Evaluator(config, model_cfg, mesh, vmapped=True)      # one compiled evaluation
+    switches = stacked_switches(entries, model_cfg.focal_level)
     miou = np.zeros((len(MODELS), len(patterns), len(patterns)))
     runs = {}
     t0 = time.perf_counter()
@@ -104,13 +110,13 @@ def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, qu
         if not quiet:
             print(f"\n== train on {p}: {', '.join(MODEL_LABELS[v.name] for v in MODELS)} (vmapped)", flush=True)
         t1 = time.perf_counter()
-        res = variants.train_stacked(cfgs[p], workdir / f"train_{p}", entries, quiet=quiet, mesh=mesh,
-                                     steps=steps, stabilizer=train_shapes)
+        res = train_and_evaluate(cfgs[p], workdir / f"train_{p}", entries=entries, validate=False, quiet=quiet,
+                                 mesh=mesh, steps=steps, stabilizer=train_shapes)
         t2 = time.perf_counter()
+        variables = {"params": res.state.params, "batch_stats": res.state.batch_stats}
         for b, q in enumerate(patterns):
-            results = variants.evaluate_stacked(cfgs[q], model_cfg, res.state, entries, val[q],
-                                                max_frames=int(config.eval_max_frames), mesh=mesh,
-                                                stabilizer=eval_shapes)
+            results = evaluator.evaluate(variables, val[q], switches=switches,
+                                         max_frames=int(config.eval_max_frames))
             for v, r in enumerate(results):
                 miou[v, a, b] = 100 * r["miou"]
         runs[p] = {"steps": res.steps, "train_s": t2 - t1, "eval_s": time.perf_counter() - t2,
@@ -128,7 +134,7 @@ def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, qu
                "frames_per_pattern": int(config.dataset_kwargs.num_frames),
                "miou": {MODEL_LABELS[m.name]: miou[v].tolist() for v, m in enumerate(MODELS)},
                "summary": cross, "runs": runs, "seconds": total, "tables": tables}
-    (workdir / "generalize.json").write_text(json.dumps(variants.jsonable(payload), indent=1))
+    (workdir / "generalize.json").write_text(json.dumps(jsonable(payload), indent=1))
     mats = {MODEL_LABELS[m.name] + " mIoU": miou[v] for v, m in enumerate(MODELS)}
     mats["Δ SFPNet − no SFP"] = miou[0] - miou[1]
     plot(mats, patterns, workdir / "generalize.png",
@@ -144,27 +150,30 @@ def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, qu
     return payload
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    rest, overrides = common.split_config_args(argv)
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=30, help="training steps per pattern")
-    ap.add_argument("--frames", type=int, default=40, help="simulated frames per pattern (train + val)")
-    ap.add_argument("--patterns", default=",".join(PATTERNS))
-    ap.add_argument("--workdir", default="runs/generalize")
-    args = ap.parse_args(rest)
-    from experiments.ablate import SYNTHETIC_MODEL
+def define_flags(fv: flags.FlagValues) -> None:
+    flags.DEFINE_integer("steps", None, "shorthand for --config.num_train_steps (steps per pattern)",
+                         flag_values=fv)
+    flags.DEFINE_integer("frames", None, "shorthand for --config.dataset_kwargs.num_frames (simulated "
+                         "frames per pattern, train + val)", flag_values=fv)
+    flags.DEFINE_list("patterns", None, f"shorthand for --config.generalize.patterns (from {', '.join(PATTERNS)})",
+                      flag_values=fv)
+    flags.DEFINE_string("workdir", "runs/generalize", "output folder", flag_values=fv)
 
-    config = common.load_config("synthetic")
-    for k, v in SYNTHETIC_MODEL.items():       # the small default model of experiments.ablate
-        config.model[k] = v
-    config.num_train_steps = args.steps
-    config.checkpoint_every_steps = 20
-    config.dataset_kwargs.num_frames = args.frames
-    common.apply_overrides(config, overrides)
-    patterns = tuple(p.strip() for p in args.patterns.split(",") if p.strip())
+
+def main(argv: list[str] | None = None) -> int:
+    args = common.parse_command_line(argv, define_flags, doc=__doc__,
+                                     default_config=lambda f: common.config_file("generalize"))
+    config = args.config
+    if args.steps is not None:
+        config.num_train_steps = args.steps
+    if args.frames is not None:
+        config.dataset_kwargs.num_frames = args.frames
+    if args.patterns is not None:
+        config.generalize.patterns = tuple(args.patterns)
+    validate_config(config)
+    patterns = tuple(p.strip() for p in config.generalize.patterns if p.strip())
     bad = [p for p in patterns if p not in PATTERNS]
-    if bad:
+    if bad or not patterns:
         common.die(f"unknown pattern(s) {bad}; choose from {PATTERNS}")
     from experiments.train import enable_compilation_cache
 
@@ -174,6 +183,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import app_run
 
-    sys.exit(run(main))
+    app_run(main)

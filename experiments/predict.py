@@ -11,15 +11,15 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
-import sys
+
+from absl import flags
 
 import numpy as np
 
 from experiments import common
-from experiments.evaluate import predict_frames
+from sfpnet_jax.train.evaluator import predict_frames
 
 
 def write_nuscenes(out: pathlib.Path, split: str, frame_id: str, labels: np.ndarray) -> pathlib.Path:
@@ -30,15 +30,15 @@ def write_nuscenes(out: pathlib.Path, split: str, frame_id: str, labels: np.ndar
     return path
 
 
+def define_flags(fv: flags.FlagValues) -> None:
+    common.define_model_source_flags(fv)
+    flags.DEFINE_string("split", "test", "the split to predict", flag_values=fv)
+    flags.DEFINE_string("out", None, "output folder", required=True, flag_values=fv)
+
+
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    rest, overrides = common.split_config_args(argv)
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    common.add_model_source_args(ap)
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--out", required=True)
-    args = ap.parse_args(rest)
-    config, model_cfg, variables = common.model_and_config_from_args(args, overrides)
+    args = common.parse_command_line(argv, define_flags, doc=__doc__, default_config=common.dataset_config_name)
+    config, model_cfg, variables = common.model_and_config_from_flags(args)
     dataset = common.make_dataset(config, args.split)
     out = pathlib.Path(args.out)
     n = 0
@@ -61,6 +61,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import app_run
 
-    sys.exit(run(main))
+    app_run(main)

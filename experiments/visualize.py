@@ -33,7 +33,6 @@ horizontal radius (faster on a CPU).
 
 from __future__ import annotations
 
-import argparse
 import os
 import pathlib
 import re
@@ -41,37 +40,35 @@ import sys
 import time
 
 import numpy as np
+from absl import flags
 
 from experiments import common
+from sfpnet_jax.cli import UsageError
 
 VIEWS = ("kernels", "gates", "correlation", "predictions")
 
 
-def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=VIEWS + ("all",))
-    ap.add_argument("--workdir")
-    ap.add_argument("--checkpoint", action="append", default=[],
-                    help="a checkpoint step folder or a converted-checkpoint folder (repeatable: "
-                         "one kernel grid each; the other views use the first)")
-    ap.add_argument("--official", help="the authors' state_dict (.pth or .npz)")
-    ap.add_argument("--steps", default="latest",
-                    help="with --workdir: 'latest', 'all' or comma-separated steps (kernel grids)")
-    ap.add_argument("--dataset", default=None, help="default: the workdir's dataset (else synthetic)")
-    ap.add_argument("--data_root", default=None)
-    ap.add_argument("--split", default=None, help="default: the config's val split")
-    ap.add_argument("--frame", type=int, default=0, help="frame index in the split")
-    ap.add_argument("--crop", type=float, default=0.0, help="keep points within this radius [m] (0: all)")
-    ap.add_argument("--level", type=int, default=None,
-                    help="1-based U-Net level of gates (default 1) and correlation (default deepest)")
-    ap.add_argument("--voxel", type=int, default=None, help="correlation query: voxel row at the level")
-    ap.add_argument("--query_class", default=None, help="correlation query: a voxel of this class")
-    ap.add_argument("--normalize", choices=("cell", "row", "all"), default="cell",
-                    help="kernel colour scale: per kernel, per level or shared")
-    ap.add_argument("--max_frames", type=int, default=0, help="label distribution: frames read (0: all)")
-    ap.add_argument("--dpi", type=int, default=100)
-    ap.add_argument("--out", required=True, help="output folder")
-    return ap
+def define_flags(fv: flags.FlagValues) -> None:
+    flags.DEFINE_string("workdir", None, "a training workdir", flag_values=fv)
+    flags.DEFINE_multi_string("checkpoint", [], "a checkpoint step folder or a converted-checkpoint folder "
+                              "(repeatable: one kernel grid each; the other views use the first)", flag_values=fv)
+    flags.DEFINE_string("official", None, "the authors' state_dict (.pth or .npz)", flag_values=fv)
+    flags.DEFINE_string("steps", "latest", "with --workdir: 'latest', 'all' or comma-separated steps (kernel grids)",
+                        flag_values=fv)
+    flags.DEFINE_string("dataset", None, "default: the workdir's dataset (else synthetic)", flag_values=fv)
+    flags.DEFINE_string("data_root", None, "the dataset's root folder", flag_values=fv)
+    flags.DEFINE_string("split", None, "default: the config's val split", flag_values=fv)
+    flags.DEFINE_integer("frame", 0, "frame index in the split", flag_values=fv)
+    flags.DEFINE_float("crop", 0.0, "keep points within this radius [m] (0: all)", flag_values=fv)
+    flags.DEFINE_integer("level", None, "1-based U-Net level of gates (default 1) and correlation (default "
+                         "deepest)", flag_values=fv)
+    flags.DEFINE_integer("voxel", None, "correlation query: voxel row at the level", flag_values=fv)
+    flags.DEFINE_string("query_class", None, "correlation query: a voxel of this class", flag_values=fv)
+    flags.DEFINE_enum("normalize", "cell", ("cell", "row", "all"),
+                      "kernel colour scale: per kernel, per level or shared", flag_values=fv)
+    flags.DEFINE_integer("max_frames", 0, "label distribution: frames read (0: all)", flag_values=fv)
+    flags.DEFINE_integer("dpi", 100, "figure resolution", flag_values=fv)
+    flags.DEFINE_string("out", None, "output folder", required=True, flag_values=fv)
 
 
 def _tag(path: str) -> str:
@@ -111,16 +108,6 @@ def _sources(args):
         steps = sorted(steps, reverse=True)
         return [(f"step{s}", dict(workdir=args.workdir, step=s)) for s in steps]
     raise SystemExit("error: give --workdir, --checkpoint or --official")
-
-
-def _load_config(args):
-    from sfpnet_jax.data import canonical_name
-
-    config = (common.load_workdir_config(args.workdir) if args.workdir
-              else common.load_config(args.dataset or "synthetic"))
-    if args.dataset and args.workdir and canonical_name(args.dataset) != config.dataset:
-        config = common.load_config(args.dataset)
-    return config
 
 
 def _class_table(info, num_classes: int):
@@ -273,20 +260,19 @@ def draw_label_distribution(dataset, out: pathlib.Path, split: str, *, max_frame
 
 def run(argv=None) -> list[str]:
     """The command; returns the paths written."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    rest, overrides = common.split_config_args(argv)
-    args = _parser().parse_args(rest)
+    args, rest = common.parse_command_line(argv, define_flags, doc=__doc__, positional=True,
+                                           default_config=common.dataset_config_name)
+    if len(rest) != 1 or rest[0] not in VIEWS + ("all",):
+        raise UsageError(f"expected one view of {', '.join(VIEWS + ('all',))}, got {rest}")
+    what = rest[0]
     if args.voxel is not None and args.query_class is not None:
         raise SystemExit("error: give --voxel or --query_class, not both")
-    config = _load_config(args)
-    common.apply_overrides(config, overrides)
-    if args.data_root:
-        config.data_root = args.data_root
+    config = common.experiment_config(args)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    views = VIEWS if args.what == "all" else (args.what,)
+    views = VIEWS if what == "all" else (what,)
     sources = _sources(args)
-    if args.what not in ("kernels", "all"):
+    if what not in ("kernels", "all"):
         sources = sources[:1]
     paths: list[str] = []
     first = None                         # the first source serves the frame views
@@ -351,6 +337,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import app_run
 
-    sys.exit(run(main))
+    app_run(main)

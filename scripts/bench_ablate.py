@@ -61,9 +61,12 @@ def child(mode: str, steps: int, seeds: int, model: str) -> dict:
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    from experiments import common, input_pipeline, variants
-    from sfpnet_jax.train.parallel import make_mesh, shard_batch
+    from experiments import common, variants
+    from sfpnet_jax.data import pipeline as input_pipeline
     from sfpnet_jax.sparse.batch import ShapeStabilizer
+    from sfpnet_jax.train import variants as stacking
+    from sfpnet_jax.train.loop import StepCache
+    from sfpnet_jax.train.parallel import make_mesh, shard_batch
 
     config = bench_config(model)
     config.num_train_steps = steps
@@ -77,11 +80,11 @@ def child(mode: str, steps: int, seeds: int, model: str) -> dict:
     batches = [shard_batch(b, mesh) for b in itertools.islice(stab.stabilized(raw, warmup=steps), steps)]
     raw.close()
     entries = variants.entries_for(variants.ABLATIONS, list(range(seeds)))
-    cache = variants.StepCache()
+    cache = StepCache()
     optimizer, _, step = cache.get(config, model_cfg, steps, mesh, info.ignore_label, vmapped=(mode == "vmapped"))
     rng = jax.random.PRNGKey(1)
     t = time.perf_counter()
-    init = jax.device_get(variants.create_stacked_state(model_cfg, optimizer, [e.seed for e in entries]))
+    init = jax.device_get(stacking.create_stacked_state(model_cfg, optimizer, [e.seed for e in entries]))
     init_s = time.perf_counter() - t
     rss0 = rss_mb()
     out = {"mode": mode, "entries": len(entries), "steps": steps, "model": model, "init_s": init_s,
@@ -99,10 +102,10 @@ def child(mode: str, steps: int, seeds: int, model: str) -> dict:
 
     t = time.perf_counter()
     if mode == "vmapped":
-        times = run(init, variants.stacked_switches(entries, model_cfg.focal_level))
+        times = run(init, stacking.stacked_switches(entries, model_cfg.focal_level))
         out.update(compile_s=times[0], steady_step_s=sum(times[1:]) / max(1, len(times) - 1))
     else:
-        per = [run(variants.index(init, i), e.variant.switches(model_cfg.focal_level)) for i, e in enumerate(entries)]
+        per = [run(stacking.index(init, i), e.variant.switches(model_cfg.focal_level)) for i, e in enumerate(entries)]
         steady = [x for ts in per for x in ts[1:]] + [ts[0] for ts in per[1:]]
         out.update(compile_s=per[0][0] - (sum(steady) / len(steady)),
                    steady_step_s=sum(steady) / len(steady))

@@ -30,7 +30,8 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     import jax
     import numpy as np
 
-    from experiments import common, input_pipeline
+    from experiments import common
+    from sfpnet_jax.data import pipeline as input_pipeline
     from sfpnet_jax.data import simulate_frame
     from sfpnet_jax.model.sfpnet import Switches, count_params
     from sfpnet_jax.train import make_optimizer
@@ -90,7 +91,8 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
 
 def pipeline_bench(num_batches: int) -> dict:
     """Frames/s of the default config's grain pipeline (workers included)."""
-    from experiments import common, input_pipeline
+    from experiments import common
+    from sfpnet_jax.data import pipeline as input_pipeline
 
     config = common.load_config("synthetic")
     info = common.dataset_info(config)

@@ -10,25 +10,25 @@ at its own bucket) and after the ShapeStabilizer that training applies.
 
 from __future__ import annotations
 
-import argparse
 import itertools
-import sys
 
-from experiments import common, input_pipeline
+from absl import flags
+
+from experiments import common
+from sfpnet_jax.data import pipeline as input_pipeline
 from sfpnet_jax.sparse.batch import ShapeStabilizer, count_shapes
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    rest, overrides = common.split_config_args(argv)
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", default="synthetic")
-    ap.add_argument("--data_root", default=None)
-    ap.add_argument("--split", default="train")
-    ap.add_argument("--epochs", type=int, default=1)
-    args = ap.parse_args(rest)
-    config = common.load_config(args.dataset)
-    common.apply_overrides(config, overrides)
+    def define(fv):
+        flags.DEFINE_string("dataset", "synthetic", "selects experiments/configs/<dataset>.py", flag_values=fv)
+        flags.DEFINE_string("data_root", None, "the dataset's root folder", flag_values=fv)
+        flags.DEFINE_string("split", "train", "the split", flag_values=fv)
+        flags.DEFINE_integer("epochs", 1, "epochs of batches", flag_values=fv)
+
+    args = common.parse_command_line(argv, define, doc=__doc__,
+                                     default_config=lambda f: common.config_file(f.dataset))
+    config = args.config
     if args.data_root:
         config.data_root = args.data_root
     info = common.dataset_info(config)
@@ -45,6 +45,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import app_run
 
-    sys.exit(run(main))
+    app_run(main)

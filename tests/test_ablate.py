@@ -13,7 +13,11 @@ import pytest
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from experiments import common, input_pipeline, variants
+from experiments import common, variants
+from sfpnet_jax.data import pipeline as input_pipeline
+from sfpnet_jax.train import variants as stacking
+from sfpnet_jax.train.evaluator import Evaluator, predict_frames
+from sfpnet_jax.train.loop import StepCache
 from sfpnet_jax.train.parallel import make_mesh, shard_batch
 from sfpnet_jax.train.state import create_train_state
 from sfpnet_jax.sparse.batch import ShapeStabilizer
@@ -57,9 +61,9 @@ def setup():
     raw = input_pipeline.train_batches(ds, config, model_cfg, 1, 0)
     batches = [shard_batch(b, mesh) for b in itertools.islice(stab.stabilized(raw, warmup=STEPS), STEPS)]
     raw.close()
-    cache = variants.StepCache()
+    cache = StepCache()
     optimizer, _, _ = cache.get(config, model_cfg, 10, mesh, info.ignore_label, vmapped=True)
-    init = jax.device_get(variants.create_stacked_state(model_cfg, optimizer, [e.seed for e in ENTRIES]))
+    init = jax.device_get(stacking.create_stacked_state(model_cfg, optimizer, [e.seed for e in ENTRIES]))
     return config, info, model_cfg, mesh, batches, cache, init
 
 
@@ -86,23 +90,23 @@ def test_vmapped_training_equals_separate_runs(setup):
     _, _, pstep = cache.get(config, model_cfg, 10, mesh, info.ignore_label, vmapped=False)
     rng = jax.random.PRNGKey(1)
     # Seeds give different initial parameters; equal seeds give equal ones.
-    leaf = lambda t, i: np.asarray(jax.tree_util.tree_leaves(variants.index(t.params, i))[0])
+    leaf = lambda t, i: np.asarray(jax.tree_util.tree_leaves(stacking.index(t.params, i))[0])
     assert not np.allclose(leaf(init, 0), leaf(init, 1))
     np.testing.assert_array_equal(leaf(init, 0), leaf(init, 2))
     t1 = time.perf_counter()
 
     vstate, vmetrics = _run(vstep, init, batches, rng,
-                            variants.stacked_switches(ENTRIES, model_cfg.focal_level), mesh)
+                            stacking.stacked_switches(ENTRIES, model_cfg.focal_level), mesh)
     t2 = time.perf_counter()
     for i, e in enumerate(ENTRIES):
-        state_i = jax.tree_util.tree_map(jnp.asarray, variants.index(init, i))
+        state_i = jax.tree_util.tree_map(jnp.asarray, stacking.index(init, i))
         pstate, pmetrics = _run(pstep, state_i, batches, rng, e.variant.switches(model_cfg.focal_level), mesh)
         for k, atol in (("loss", 1e-5), ("grad_norm", 1e-5), ("train_acc", 2e-3)):
             # train_acc counts argmax hits: a few near-tied voxels may flip (2e-3 ~ 25 voxels).
             np.testing.assert_allclose([float(m[k][i]) for m in vmetrics], [float(m[k]) for m in pmetrics],
                                        rtol=2e-4, atol=atol, err_msg=f"{e.name} {k}")
         assert all(float(m["finite"][i]) == 1.0 for m in vmetrics)
-        _close(variants.index(vstate, i), pstate, e.name)
+        _close(stacking.index(vstate, i), pstate, e.name)
         assert int(vstate.step[i]) == STEPS
     t3 = time.perf_counter()
     # The variants really differ (the switches act): losses after the first step are distinct.
@@ -116,25 +120,24 @@ def test_create_stacked_state_matches_create_train_state(setup):
     config, info, model_cfg, mesh, batches, cache, init = setup
     optimizer, _, _ = cache.get(config, model_cfg, 10, mesh, info.ignore_label, vmapped=True)
     single = jax.device_get(create_train_state(model_cfg, optimizer, ENTRIES[1].seed))
-    _close(variants.index(init, 1), single, "init seed 1")
+    _close(stacking.index(init, 1), single, "init seed 1")
 
 
 @pytest.mark.slow
 def test_vmapped_evaluation_equals_plain(setup):
     """``predict_frames(vmapped=True)`` slice i == ``predict_frames`` of entry i alone (2 compiles)."""
-    from experiments.evaluate import predict_frames
-
     config, info, model_cfg, mesh, batches, cache, init = setup
     val = common.make_dataset(config, "val")
     variables = {"params": init.params, "batch_stats": init.batch_stats}
-    switches = variants.stacked_switches(ENTRIES, model_cfg.focal_level)
+    switches = stacking.stacked_switches(ENTRIES, model_cfg.focal_level)
     stacked = dict(predict_frames(config, model_cfg, variables, val, max_frames=1, mesh=mesh,
                                   switches=switches, vmapped=True))
     assert list(stacked) == [0]
     for i, e in enumerate(ENTRIES[:2]):
-        alone = dict(predict_frames(config, model_cfg, variants.index(variables, i), val, max_frames=1, mesh=mesh,
+        alone = dict(predict_frames(config, model_cfg, stacking.index(variables, i), val, max_frames=1, mesh=mesh,
                                     switches=e.variant.switches(model_cfg.focal_level)))
         assert stacked[0].shape[1:] == alone[0].shape == (len(val[0].labels), info.num_classes)
         np.testing.assert_allclose(stacked[0][i], alone[0], rtol=1e-4, atol=1e-6, err_msg=e.name)
-    metrics = variants.evaluate_stacked(config, model_cfg, init, ENTRIES, val, max_frames=1, mesh=mesh)
+    metrics = Evaluator(config, model_cfg, mesh, vmapped=True).evaluate(
+        variables, val, switches=switches, max_frames=1)
     assert len(metrics) == len(ENTRIES) and all(0.0 <= m["miou"] <= 1.0 for m in metrics)

@@ -100,3 +100,52 @@ def test_train_missing_root_and_bad_dataset(tmp_path):
     p = _command("experiments.train", "--dataset=nope")
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.startswith("error: no config for --dataset='nope'")
+
+
+def test_absl_flag_errors_exit_2(tmp_path):
+    for args, msg in [(("--bogus=1",), "error: Unknown command line flag 'bogus'"),
+                      (("--num_devices=x",), "error: flag --num_devices=x"),
+                      (("--config.batch_size=x",), "error: flag --config.batch_size=x"),
+                      (("--config.nope=1",), "error: --config: no such field 'nope'"),
+                      (("positional",), "error: unexpected arguments ['positional']")]:
+        p = _command("experiments.train", *args)
+        assert p.returncode == 2, (args, p.stderr[-2000:])
+        assert "Traceback" not in p.stderr and p.stderr.startswith(msg), (args, p.stderr)
+    p = _command("experiments.make_synthetic", "--frames=3")  # a required flag missing
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--out" in p.stderr, p.stderr
+    p = _command("experiments.train", "--help")
+    assert p.returncode == 0 and "--config" in p.stdout and "--dataset" in p.stdout
+
+
+@pytest.mark.parametrize("args,msg", [
+    (("--config.batch_size=0",), "error: config.batch_size=0: must be >= 1"),
+    (("--config.num_epochs=-1",), "error: config.num_epochs=-1: must be >= 0"),
+    (("--config.num_train_steps=-5",), "error: config.num_train_steps=-5: must be >= 0"),
+    (("--config.optimizer.lr=0",), "error: config.optimizer.lr=0.0: must be > 0"),
+    (("--config.optimizer.lr=-1e-3",), "error: config.optimizer.lr=-0.001: must be > 0"),
+    (("--config.dataset=nope",), "error: config.dataset='nope': unknown dataset 'nope'"),
+])
+def test_config_validated_before_anything_runs(args, msg):
+    p = _command("experiments.train", *args, f"--workdir={REPO / 'runs' / 'never_written'}")
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    assert p.stderr.startswith(msg) and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert not (REPO / "runs" / "never_written").exists()
+
+
+def test_dataset_without_data_root_shows_the_layout():
+    p = _command("experiments.train", "--dataset=pandaset")
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    assert p.stderr.startswith("error: --dataset=pandaset needs --data_root")
+    assert "Expected layout:" in p.stderr and "00.pkl.gz" in p.stderr
+
+
+def test_config_flag_and_dataset_shorthand_agree():
+    from experiments import common, train
+
+    fv, config = train.parse_args(["--dataset=pandaset", "--data_root=/x", "--config.optimizer.lr=4e-4"])
+    fv2, config2 = train.parse_args([f"--config={common.config_file('pandaset')}", "--data_root=/x",
+                                     "--config.optimizer.lr=4e-4"])
+    assert config.to_dict() == config2.to_dict()
+    assert config.optimizer.lr == 4e-4 and config.dataset == "pandaset" and config.data_root == "/x"
+    _, default = train.parse_args([])
+    assert default.to_dict() == common.load_config("synthetic").to_dict()

@@ -25,7 +25,8 @@ import numpy as np
 from jax.sharding import Mesh
 sys.path.insert(0, {repo!r})
 from tests.test_train import tiny_config
-from experiments import common, input_pipeline
+from experiments import common
+from sfpnet_jax.data import pipeline as input_pipeline
 from sfpnet_jax.model.sfpnet import Switches
 from sfpnet_jax.train import make_optimizer
 from sfpnet_jax.train import parallel, state as train_state, step as train_step

@@ -167,7 +167,10 @@ def test_official_checkpoint_loads_for_its_dataset_without_a_config(official_sma
 def test_explicit_model_override_wins_over_the_checkpoint(official_small, capsys):
     from experiments import common
 
-    config = common.apply_overrides(common.load_config("smid"), ["--config.model.unet_layers=(1, 2)"])
+    fv = common.parse_command_line(["--dataset=smid", "--config.model.unet_layers=(1, 2)"],
+                                   common.define_model_source_flags, default_config=common.dataset_config_name)
+    config = fv.config
+    assert common.config_overrides(fv) == {"model.unet_layers": (1, 2)}
     with pytest.raises(CheckpointMismatch, match="78 unknown key"):
         common.load_variables(official=str(official_small / "state_dict.npz"), config=config,
                               explicit_model_fields=["unet_layers"])

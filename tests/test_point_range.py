@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import common, evaluate
+from experiments import common
+from sfpnet_jax.train import evaluator as evaluate
 from sfpnet_jax.data import Frame
 from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
 
@@ -70,14 +71,14 @@ def test_far_point_gets_its_clamped_voxels_prediction(setup):
 
 def test_confusion_counts_every_labelled_point_once(setup):
     c, model_cfg, variables, ds = setup
-    result = evaluate.evaluate(c, model_cfg, variables, ds, quiet=True)
+    result = evaluate.evaluate(c, model_cfg, variables, ds)
     labelled = sum(int((ds[i].labels != ds.info.ignore_label).sum()) for i in range(len(ds)))
     assert int(result["confusion"].sum()) == labelled
 
 
 def test_tta_votes_apply_the_full_training_transform(setup):
     """TTA vote v = the training transform with the flip fixed to v % 4, translation included."""
-    from experiments import input_pipeline
+    from sfpnet_jax.data import pipeline as input_pipeline
 
     c, model_cfg, _, ds = setup
     c = c.copy_and_resolve_references()

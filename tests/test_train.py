@@ -11,8 +11,10 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import common, input_pipeline, train
-from sfpnet_jax.train import read_jsonl
+from experiments import common, train
+from sfpnet_jax.data import pipeline as input_pipeline
+from sfpnet_jax.train import loop, read_jsonl
+from sfpnet_jax.train import config as train_config
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -53,7 +55,7 @@ def cache(tmp_path_factory):
 def full_run(cache, tmp_path_factory):
     """An uninterrupted 4-step run."""
     full = tmp_path_factory.mktemp("full")
-    train.train_and_evaluate(tiny_config(cache), full, quiet=True)
+    loop.train_and_evaluate(tiny_config(cache), full, quiet=True)
     return full
 
 
@@ -61,8 +63,8 @@ def test_resume_continues_exactly(cache, full_run, tmp_path):
     cfg = tiny_config(cache)
     full = full_run
     part = tmp_path / "part"
-    train.train_and_evaluate(cfg, part, stop_after=2, quiet=True)      # "killed" after step 2
-    train.train_and_evaluate(cfg, part, quiet=True)                    # the same command again
+    loop.train_and_evaluate(cfg, part, stop_after=2, quiet=True)       # "killed" after step 2
+    loop.train_and_evaluate(cfg, part, quiet=True)                     # the same command again
     a = {r["step"]: r["train/loss"] for r in read_jsonl(full / "metrics.jsonl") if "train/loss" in r}
     b = {r["step"]: r["train/loss"] for r in read_jsonl(part / "metrics.jsonl") if "train/loss" in r}
     assert sorted(a) == sorted(b) == [1, 2, 3, 4]
@@ -73,13 +75,37 @@ def test_resume_continues_exactly(cache, full_run, tmp_path):
     jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7), va, vb)
 
 
+def test_damaged_newest_checkpoint_resumes_from_the_older(cache, full_run, tmp_path, capfd):
+    import os
+
+    cfg = tiny_config(cache)
+    part = tmp_path / "damaged"
+    loop.train_and_evaluate(cfg, part, quiet=True)                     # checkpoints at steps 2 and 4
+    step4 = part / "checkpoints" / "4"
+    files = [pathlib.Path(r) / f for r, _, fs in os.walk(step4 / "state") for f in fs]
+    big = max(files, key=lambda f: f.stat().st_size)
+    with open(big, "r+b") as f:                                        # bit rot / a partial copy
+        f.truncate(big.stat().st_size // 2)
+    capfd.readouterr()
+    loop.train_and_evaluate(cfg, part, quiet=True)                     # the same command again
+    err = capfd.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("warning: checkpoint ") and str(step4) in lines[0] \
+        and "resuming from step 2" in lines[0], err
+    assert (part / "checkpoints" / "4.damaged").is_dir()               # kept, never deleted
+    _, _, va = common.load_variables(workdir=str(full_run))
+    _, _, vb = common.load_variables(workdir=str(part))
+    jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7), va, vb)
+
+
 MULTI_DEVICE_SCRIPT = r"""
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_default_matmul_precision", "highest")
 sys.path.insert(0, {repo!r})
 from tests.test_train import tiny_config
-from experiments import common, input_pipeline
+from experiments import common
+from sfpnet_jax.data import pipeline as input_pipeline
 from sfpnet_jax.model.sfpnet import Switches
 from sfpnet_jax.train import make_optimizer
 from sfpnet_jax.train import parallel, state as train_state, step as train_step
@@ -136,11 +162,11 @@ class NaNFeatures:
 
 def test_non_finite_loss_stops_with_step_and_keeps_state(cache, tmp_path, monkeypatch):
     cfg = tiny_config(cache)
-    real = common.make_dataset
-    monkeypatch.setattr(common, "make_dataset",
+    real = train_config.make_dataset
+    monkeypatch.setattr(train_config, "make_dataset",
                         lambda config, split: NaNFeatures(real(config, split)) if split == "train" else real(config, split))
-    with pytest.raises(train.NonFiniteLoss, match="at step 0"):
-        train.train_and_evaluate(cfg, tmp_path / "nan", quiet=True)
+    with pytest.raises(loop.NonFiniteLoss, match="at step 0"):
+        loop.train_and_evaluate(cfg, tmp_path / "nan", quiet=True)
 
 
 def test_augment_flip_types_and_tta_votes():
@@ -159,19 +185,20 @@ def test_augment_flip_types_and_tta_votes():
 
 
 def test_evaluate_with_tta_probabilities(cache):
-    from experiments.evaluate import evaluate, predict_frames
+    from sfpnet_jax.train.evaluator import evaluate, predict_frames
+    from sfpnet_jax.train.state import init_variables
 
     cfg = tiny_config(cache)
     info = common.dataset_info(cfg)
     mcfg = common.model_config(cfg, info)
-    variables = train_state.init_variables(mcfg, 0)
+    variables = init_variables(mcfg, 0)
     ds = common.make_dataset(cfg, "val")
     got = list(predict_frames(cfg, mcfg, variables, ds, votes=2, max_frames=1))
     assert len(got) == 1
     i, probs = got[0]
     assert probs.shape == (len(ds[i].points), info.num_classes)
     np.testing.assert_allclose(probs.sum(-1), 1.0, rtol=1e-5)
-    res = evaluate(cfg, mcfg, variables, ds, votes=1, max_frames=1, quiet=True)
+    res = evaluate(cfg, mcfg, variables, ds, votes=1, max_frames=1)
     assert 0.0 <= res["oa"] <= 1.0 and res["confusion"].sum() == (ds[0].labels != 255).sum()
 
 

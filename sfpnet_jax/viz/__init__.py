@@ -80,11 +80,11 @@ def prepare_frame(points: np.ndarray, labels: np.ndarray | None, cfg: SFPNetConf
                   policy=None, tile: int | None = None, ignore_label: int = 255,
                   name: str = "frame") -> FrameInputs:
     """Voxelize one frame as evaluation does (mean features, majority labels) and pack it into a
-    single-frame batch with the rulebooks ``cfg`` needs. ``crop`` > 0 first keeps the points
+    single-frame batch with the rulebooks ``cfg`` needs (the input pipeline's
+    :func:`~sfpnet_jax.data.pipeline.single_frame_batch`). ``crop`` > 0 first keeps the points
     within that horizontal radius (metres)."""
-    from sfpnet_jax.sparse.batch import CapacityPolicy, FrameVoxels, build_batch
-    from sfpnet_jax.sparse.tables import DEFAULT_TILE
-    from sfpnet_jax.sparse.voxelize import voxelize
+    from sfpnet_jax.data import Frame
+    from sfpnet_jax.data.pipeline import single_frame_batch
 
     points = np.asarray(points, np.float32)
     labels = None if labels is None else np.asarray(labels, np.int32)
@@ -93,12 +93,9 @@ def prepare_frame(points: np.ndarray, labels: np.ndarray | None, cfg: SFPNetConf
     if points.shape[1] != cfg.input_c:
         raise ValueError(f"{name}: points have {points.shape[1]} columns but the model takes "
                          f"input_c={cfg.input_c}")
-    v = voxelize(points, voxel_size, labels=labels, mode="mean", point_range=point_range or None,
-                 where=name)
-    fv = FrameVoxels(coords=v.coords, feats=v.feats, labels=v.labels, inverse=v.inverse,
-                     point_labels=labels, name=name, xyz=v.xyz)
-    batch = build_batch([fv], cfg.kernels_per_level(), policy=policy or CapacityPolicy(),
-                        tile=tile or DEFAULT_TILE, ignore_label=ignore_label, with_points=True)
+    batch, v = single_frame_batch(Frame(points=points, labels=labels, frame_id=name, path=""), cfg,
+                                  voxel_size, point_range=point_range, policy=policy, tile=tile,
+                                  ignore_label=ignore_label)
     return FrameInputs(points=points, labels=labels, batch=batch,
                        origin=np.asarray(v.origin, np.float64), voxel_size=float(voxel_size))
 

@@ -1,5 +1,8 @@
-"""Input pipeline: frames -> augmentation -> voxelization -> fixed-capacity SparseBatch, in
-grain worker processes with prefetch.
+"""The input pipeline: frames -> augmentation -> voxelization -> rulebooks -> padding, i.e.
+fixed-capacity :class:`~sfpnet_jax.sparse.batch.SparseBatch` es, in grain worker processes
+with prefetch. Training (:func:`train_batches`), evaluation (:func:`eval_batches`) and the
+figures (:func:`single_frame_batch`, used by ``sfpnet_jax.viz.prepare_frame``) all build
+their batches here.
 
 Everything here is host-side NumPy. A training epoch is a deterministic function of
 ``(seed, epoch)``: the order is a seeded shuffle and each frame's augmentation is seeded by its
@@ -18,7 +21,11 @@ from sfpnet_jax.data import Frame
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.sparse.batch import (CapacityPolicy, FrameVoxels, SparseBatch, build_batch,
                                      stack_for_devices)
-from sfpnet_jax.sparse.voxelize import voxelize
+from sfpnet_jax.sparse.tables import DEFAULT_TILE
+from sfpnet_jax.sparse.voxelize import Voxels, voxelize
+
+__all__ = ["Augment", "Voxelizer", "Packer", "FrameTransform", "policy_from_config", "packer",
+           "steps_per_epoch", "train_batches", "eval_batches", "single_frame_batch"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,15 +78,22 @@ class Voxelizer:
     voxel_max: int = 0
     point_range: tuple = ()
 
-    def __call__(self, frame: Frame, points: np.ndarray, rng: np.random.Generator) -> FrameVoxels:
-        v = voxelize(points, self.voxel_size, labels=frame.labels,
-                     mode="random" if self.train else "mean", rng=rng,
-                     point_range=self.point_range or None, max_voxels=self.voxel_max or None,
-                     where=frame.path or frame.frame_id)
+    def voxelize(self, frame: Frame, points: np.ndarray, rng: np.random.Generator | None) -> Voxels:
+        """The voxels of ``points`` (``frame``'s, possibly augmented), with ``frame.labels``."""
+        return voxelize(points, self.voxel_size, labels=frame.labels,
+                        mode="random" if self.train else "mean", rng=rng,
+                        point_range=self.point_range or None, max_voxels=self.voxel_max or None,
+                        where=frame.path or frame.frame_id)
+
+    def frame_voxels(self, frame: Frame, v: Voxels) -> FrameVoxels:
+        """What the packer takes (evaluation keeps the inverse index and the point labels)."""
         return FrameVoxels(coords=v.coords, feats=v.feats, labels=v.labels, xyz=v.xyz,
                            inverse=None if self.train else v.inverse,
                            point_labels=None if self.train else frame.labels,
                            name=frame.path or frame.frame_id)
+
+    def __call__(self, frame: Frame, points: np.ndarray, rng: np.random.Generator | None) -> FrameVoxels:
+        return self.frame_voxels(frame, self.voxelize(frame, points, rng))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +108,11 @@ class Packer:
     ignore_label: int
     with_points: bool
 
+    def build(self, frames: Sequence[FrameVoxels]) -> SparseBatch:
+        """One device's batch (no device axis) of up to ``frames_per_device`` frames."""
+        return build_batch(frames, self.kernels, num_frames=self.frames_per_device, policy=self.policy,
+                           tile=self.tile, ignore_label=self.ignore_label, with_points=self.with_points)
+
     def __call__(self, frames: Sequence[FrameVoxels]) -> SparseBatch:
         frames = list(frames)
         groups = [frames[d * self.frames_per_device:(d + 1) * self.frames_per_device]
@@ -102,9 +121,7 @@ class Packer:
         for g in groups:
             # A short last batch can leave a device without frames: it gets a stand-in frame
             # whose labels are ignored (evaluation skips it by frame index).
-            b = build_batch(g or frames[:1], self.kernels, num_frames=self.frames_per_device,
-                            policy=self.policy, tile=self.tile, ignore_label=self.ignore_label,
-                            with_points=self.with_points)
+            b = self.build(g or frames[:1])
             batches.append(b if g else _without_labels(b, self.ignore_label))
         return stack_for_devices(batches, self.ignore_label)
 
@@ -131,10 +148,12 @@ class FrameTransform(grain.transforms.RandomMap):
 
 
 def policy_from_config(config) -> CapacityPolicy:
+    """The capacity policy of an experiment config (``capacity_growth``)."""
     return CapacityPolicy(growth=float(config.capacity_growth))
 
 
 def packer(config, model_cfg: SFPNetConfig, num_devices: int, with_points: bool, ignore_label: int) -> Packer:
+    """The packer of an experiment config: ``batch_size`` frames over ``num_devices`` devices."""
     if config.batch_size % num_devices:
         raise SystemExit(f"error: batch_size={config.batch_size} is not divisible by {num_devices} devices")
     return Packer(kernels=tuple(tuple(k) for k in model_cfg.kernels_per_level()), num_devices=num_devices,
@@ -143,6 +162,7 @@ def packer(config, model_cfg: SFPNetConfig, num_devices: int, with_points: bool,
 
 
 def steps_per_epoch(num_frames: int, batch_size: int) -> int:
+    """Training steps per (drop-remainder) epoch, at least 1."""
     return max(1, num_frames // batch_size)
 
 
@@ -196,3 +216,17 @@ def eval_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, vot
                                                          per_worker_buffer_size=int(config.prefetch)))
     for i, batch in enumerate(it):
         yield batch, list(range(i * config.batch_size, min(n, (i + 1) * config.batch_size)))
+
+
+def single_frame_batch(frame: Frame, model_cfg: SFPNetConfig, voxel_size: float, *,
+                       point_range: Sequence[float] | None = None, policy: CapacityPolicy | None = None,
+                       tile: int | None = None, ignore_label: int = 255) -> tuple[SparseBatch, Voxels]:
+    """One un-augmented frame voxelized as evaluation does (mean features, majority labels)
+    and packed into a single-frame batch (no device axis, with point indices) with the
+    rulebooks ``model_cfg`` needs; also returns the voxels (their ``origin`` places the grid)."""
+    vox = Voxelizer(float(voxel_size), False, 0, tuple(point_range or ()))
+    v = vox.voxelize(frame, frame.points, None)
+    pack = Packer(kernels=tuple(tuple(k) for k in model_cfg.kernels_per_level()), num_devices=1,
+                  frames_per_device=1, tile=int(tile or DEFAULT_TILE), policy=policy or CapacityPolicy(),
+                  ignore_label=ignore_label, with_points=True)
+    return pack.build([vox.frame_voxels(frame, v)]), v

@@ -1,0 +1,220 @@
+"""Per-point evaluation on device, for one model or a stack of variants, with test-time
+augmentation.
+
+The authors score every point (through the voxelizer's inverse index), not voxels. Here all of
+it runs on the devices: voxel logits -> softmax -> per-point probabilities (the inverse index)
+-> TTA votes summed -> argmax -> a ``[K, K]`` confusion matrix, summed over the mesh (``psum``
+inside the ``shard_map``; the mesh spans every host's devices) and accumulated over the split
+in a device buffer. The host receives one ``[K, K]`` per evaluation (``[E, K, K]`` for ``E``
+stacked entries); metrics come from :mod:`sfpnet_jax.train.metrics`.
+
+:class:`Evaluator` holds the two jit-compiled steps and a
+:class:`~sfpnet_jax.sparse.batch.ShapeStabilizer`, so repeated validations during training
+reuse one compiled program. :meth:`Evaluator.predict` is the per-point path (probabilities per
+frame, for writing label files).
+
+TTA: vote ``v`` applies the training transform with the flip fixed to ``v % 4``; the votes of
+a batch are stacked on an axis the step scans over, so one forward is compiled per shape.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Iterator, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import PartitionSpec as P
+
+from sfpnet_jax.data.pipeline import eval_batches
+from sfpnet_jax.errors import UserInputError
+from sfpnet_jax.model.config import SFPNetConfig
+from sfpnet_jax.model.sfpnet import SFPNet, Switches
+from sfpnet_jax.sparse.batch import ShapeStabilizer, SparseBatch
+from sfpnet_jax.train.metrics import confusion_matrix, format_table, segmentation_metrics
+from sfpnet_jax.train.parallel import AXIS, fetch, make_mesh, replicate, shard_batch
+
+__all__ = ["Evaluator", "evaluate", "predict_frames"]
+
+# The device buffer is int32: flush it to the host (int64) before it could overflow.
+_INT32_MAX = np.iinfo(np.int32).max
+
+
+class Evaluator:
+    """Compiled per-point evaluation of ``model_cfg`` under ``config``'s evaluation pipeline.
+
+    ``vmapped``: variables and switches carry a leading entry axis (stacked variants); results
+    are per entry. Reuse one instance across validations: its steps are jitted once and its
+    shape stabilizer keeps the padded shapes (hence the compiled programs) stable.
+    """
+
+    def __init__(self, config, model_cfg: SFPNetConfig, mesh=None, *, vmapped: bool = False,
+                 ignore_label: int | None = None):
+        from sfpnet_jax.train.config import dataset_info
+
+        self.config = config
+        self.model_cfg = model_cfg
+        self.mesh = mesh or make_mesh()
+        self.vmapped = vmapped
+        self.num_classes = int(model_cfg.classes)
+        self.ignore_label = int(dataset_info(config).ignore_label if ignore_label is None else ignore_label)
+        self.stabilizer = ShapeStabilizer(self.ignore_label)
+        self.num_traces = 0           # traces of the confusion step (one per compiled shape)
+        self._model = SFPNet(model_cfg)
+        self._confusion_step = self._build_confusion_step()
+        self._probs_step = self._build_probs_step()
+
+    # ------------------------------------------------------------------------------------------
+    # Device code
+
+    def _vote_sum(self, variables, votes: SparseBatch, switches) -> jax.Array:
+        """Per-point class probabilities summed over the votes axis: ``[(E,) P, K]``."""
+        model = self._model
+
+        def point_probs(variables, batch, switches):
+            logits = model.apply(variables, batch, switches, train=False)
+            probs = jax.nn.softmax(logits.astype(jnp.float32), -1)
+            # padding points index the row past the end: probability 0
+            return jnp.take(probs, batch.point_voxel, axis=0, mode="fill", fill_value=0.0)
+
+        if self.vmapped:
+            point_probs = jax.vmap(point_probs, in_axes=(0, None, 0))
+        num_points = votes.point_voxel.shape[-1]
+        lead = (jax.tree_util.tree_leaves(switches)[0].shape[0],) if self.vmapped else ()
+        init = jnp.zeros(lead + (num_points, self.num_classes), jnp.float32)
+
+        def body(acc, batch):
+            return acc + point_probs(variables, batch, switches), None
+
+        acc, _ = jax.lax.scan(body, init, votes)
+        return acc
+
+    def _build_confusion_step(self):
+        k, ignore = self.num_classes, self.ignore_label
+
+        def device_step(conf, variables, votes, switches):
+            self.num_traces += 1      # Python side effect: runs once per trace
+            votes = jax.tree_util.tree_map(lambda x: x[0], votes)       # this device's [V, ...]
+            pred = jnp.argmax(self._vote_sum(variables, votes, switches), -1)
+            labels = votes.point_labels[0]                              # equal for every vote
+            count = lambda p: confusion_matrix(p, labels, k, ignore)
+            local = jax.vmap(count)(pred) if self.vmapped else count(pred)
+            return conf + jax.lax.psum(local, AXIS)
+
+        step = jax.shard_map(device_step, mesh=self.mesh, in_specs=(P(), P(), P(AXIS), P()),
+                             out_specs=P(), check_vma=False)
+        return jax.jit(step, donate_argnums=(0,))
+
+    def _build_probs_step(self):
+        def device_step(variables, votes, switches):
+            votes = jax.tree_util.tree_map(lambda x: x[0], votes)
+            return self._vote_sum(variables, votes, switches)[None]
+
+        step = jax.shard_map(device_step, mesh=self.mesh, in_specs=(P(), P(AXIS), P()),
+                             out_specs=P(AXIS), check_vma=False)
+        return jax.jit(step)
+
+    # ------------------------------------------------------------------------------------------
+    # Host side
+
+    def _switches(self, switches):
+        return switches if switches is not None else Switches.full(self.model_cfg.focal_level)
+
+    def _groups(self, dataset, votes: int, max_frames: int) -> Iterator[tuple[SparseBatch, list[int], SparseBatch]]:
+        """``(votes stacked on axis 1 [D, V, ...], dataset indices, vote 0's host batch)``;
+        the votes of a group are re-padded to one shape."""
+        config = self.config
+        ndev = self.mesh.devices.size
+        streams = [eval_batches(dataset, config, self.model_cfg, ndev, vote=v, tta=votes > 1,
+                                max_frames=max_frames) for v in range(votes)]
+        head: list = []
+        groups = zip(*streams)
+        for _ in range(int(config.shape_warmup_batches)):
+            try:
+                head.append(next(groups))
+            except StopIteration:
+                break
+        for group in head:
+            for b, _ in group:
+                self.stabilizer.observe(b)
+        for group in (*head, *groups):
+            for b, _ in group:
+                self.stabilizer.observe(b)
+            padded = [self.stabilizer(b) for b, _ in group]
+            stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs, axis=1), *padded)
+            yield stacked, group[0][1], padded[0]
+
+    def confusion(self, variables, dataset, *, switches=None, votes: int = 1,
+                  max_frames: int = 0) -> tuple[np.ndarray, int]:
+        """``([K, K] or [E, K, K] int64 per-point confusion matrix, frames)`` over ``dataset``."""
+        k = self.num_classes
+        lead = (jax.tree_util.tree_leaves(switches)[0].shape[0],) if self.vmapped else ()
+        zeros = lambda: replicate(np.zeros(lead + (k, k), np.int32), self.mesh)
+        switches = replicate(fetch(self._switches(switches)), self.mesh)
+        total = np.zeros(lead + (k, k), np.int64)
+        conf, pending, frames = zeros(), 0, 0
+        for batch, idx, host in self._groups(dataset, votes, max_frames):
+            if host.point_labels is None:
+                raise UserInputError(f"split {getattr(dataset, 'split', '?')!r} has no labels to evaluate")
+            labelled = int(np.count_nonzero(np.asarray(host.point_labels) != self.ignore_label))
+            if pending + labelled > _INT32_MAX:
+                total += fetch(conf)
+                conf, pending = zeros(), 0
+            conf = self._confusion_step(conf, variables, shard_batch(batch, self.mesh), switches)
+            pending += labelled
+            frames += len(idx)
+        total += fetch(conf)
+        return total, frames
+
+    def evaluate(self, variables, dataset, *, switches=None, votes: int = 1, max_frames: int = 0
+                 ) -> dict | list[dict]:
+        """Per-point metrics (``segmentation_metrics`` + ``table``, ``confusion``, ``frames``,
+        ``seconds``); a list with one dict per entry when ``vmapped``."""
+        t0 = time.perf_counter()
+        conf, frames = self.confusion(variables, dataset, switches=switches, votes=votes,
+                                      max_frames=max_frames)
+        seconds = time.perf_counter() - t0
+        info = dataset.info
+        title = f"{info.name} {dataset.split}: {frames} frames, {votes} vote(s)"
+
+        def metrics(c: np.ndarray) -> dict:
+            m = segmentation_metrics(c)
+            m["table"] = format_table(m, info.class_names, title=title)
+            m.update(confusion=c, frames=frames, seconds=seconds)
+            return m
+
+        return [metrics(c) for c in conf] if self.vmapped else metrics(conf)
+
+    def predict(self, variables, dataset, *, switches=None, votes: int = 1, max_frames: int = 0
+                ) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(dataset index, per-point class probabilities [(E,) P, K])`` per frame
+        (averaged over the votes)."""
+        ndev = self.mesh.devices.size
+        fpd = int(self.config.batch_size) // ndev
+        switches = replicate(fetch(self._switches(switches)), self.mesh)
+        for batch, idx, host in self._groups(dataset, votes, max_frames):
+            out = self._probs_step(variables, shard_batch(batch, self.mesh), switches)
+            probs = np.asarray(multihost_utils.process_allgather(out, tiled=True))   # [D, (E,) P, K]
+            psample = np.asarray(host.point_sample)
+            for d in range(ndev):
+                for s in range(fpd):
+                    j = d * fpd + s
+                    if j < len(idx):
+                        yield idx[j], probs[d][..., psample[d] == s, :] / votes
+
+
+def predict_frames(config, model_cfg: SFPNetConfig, variables, dataset, *, votes: int = 1,
+                   max_frames: int = 0, mesh=None, switches=None, vmapped: bool = False
+                   ) -> Iterator[tuple[int, np.ndarray]]:
+    """One-shot :meth:`Evaluator.predict` (builds an evaluator; reuse one to avoid recompiles)."""
+    yield from Evaluator(config, model_cfg, mesh, vmapped=vmapped).predict(
+        variables, dataset, switches=switches, votes=votes, max_frames=max_frames)
+
+
+def evaluate(config, model_cfg: SFPNetConfig, variables, dataset, *, votes: int = 1, max_frames: int = 0,
+             mesh=None, switches=None, vmapped: bool = False) -> dict | list[dict]:
+    """One-shot :meth:`Evaluator.evaluate`."""
+    return Evaluator(config, model_cfg, mesh, vmapped=vmapped).evaluate(
+        variables, dataset, switches=switches, votes=votes, max_frames=max_frames)

@@ -1,0 +1,253 @@
+"""The training loop: one model, or a stack of variants trained side by side in one vmapped
+program; resume, validation, checkpoints and logs.
+
+Read top to bottom: config -> data -> optimizer/step -> state (fresh or restored) -> loop.
+Each step is dispatched without waiting for the device: the metrics stay on device and are
+fetched every ``config.log_every_steps`` steps (and before validating or checkpointing), in
+one transfer. A step with a non-finite loss or gradient leaves the state unchanged (the step's
+own guard); a single-model run then stops at the next fetch with :class:`NonFiniteLoss`
+naming that step, a stacked run counts it in that entry's ``skipped`` and goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import pathlib
+import time
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from sfpnet_jax.data.pipeline import steps_per_epoch, train_batches
+from sfpnet_jax.model.sfpnet import Switches
+from sfpnet_jax.sparse.batch import ShapeStabilizer
+from sfpnet_jax.train import config as config_lib
+from sfpnet_jax.train.checkpoint import CheckpointManager, abstract_like
+from sfpnet_jax.train.evaluator import Evaluator
+from sfpnet_jax.train.log_utils import MetricWriter, ProgressBar
+from sfpnet_jax.train.losses import with_frequency_weights
+from sfpnet_jax.train.parallel import fetch, make_mesh, replicate, shard_batch
+from sfpnet_jax.train.state import TrainState, create_train_state
+from sfpnet_jax.train.step import create_model, make_train_step
+from sfpnet_jax.train.variants import Entry, create_stacked_state, stacked_switches
+
+__all__ = ["NonFiniteLoss", "StepCache", "TrainResult", "train_and_evaluate"]
+
+
+class NonFiniteLoss(RuntimeError):
+    """Training produced a NaN/inf loss or gradient."""
+
+
+class StepCache:
+    """Compiled train steps reused across runs with the same model, optimizer length, loss and
+    vmapping (jit caches per function object; rebuilding the step would recompile)."""
+
+    def __init__(self):
+        self._steps: dict = {}
+
+    def get(self, config, model_cfg, num_steps: int, mesh, ignore_label: int, vmapped: bool = True,
+            loss_cfg=None):
+        """``(optimizer, schedule, train_step)``; ``loss_cfg`` defaults to ``config.loss``."""
+        loss_cfg = config.loss if loss_cfg is None else loss_cfg
+        key = (model_cfg, int(num_steps), vmapped, tuple(mesh.devices.flat),
+               config_lib.config_to_json(config.optimizer), config_lib.config_to_json(loss_cfg))
+        if key not in self._steps:
+            optimizer, schedule = config_lib.make_optimizer_for(config, num_steps)
+            step = make_train_step(create_model(model_cfg), optimizer, schedule, loss_cfg, ignore_label,
+                                   mesh, vmapped=vmapped)
+            self._steps[key] = (optimizer, schedule, step)
+        return self._steps[key]
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What :func:`train_and_evaluate` returns (per-entry arrays for a stacked run)."""
+
+    state: TrainState                 # final state, host NumPy (stacked: leading entry axis)
+    steps: int                        # the global step reached
+    total_steps: int
+    seconds: float                    # wall time of this call's loop (compiles included)
+    first_step_s: float               # the first step of this call (compilation)
+    skipped: np.ndarray               # per entry: non-finite steps (the state kept)
+    final_loss: np.ndarray            # per entry: last finite training loss
+    compiled_shapes: int
+    resumed_from: int | None
+    val: Any = None                   # the last validation (a dict; a list per entry if stacked)
+    best: dict = dataclasses.field(default_factory=lambda: {"miou": float("nan")})
+    frames_per_s: float = float("nan")
+
+
+def _scalars(metrics: dict, names: Sequence[str] | None, prefix: str) -> dict[str, float]:
+    if names is None:
+        return {f"{prefix}/{k}": float(v) for k, v in metrics.items()}
+    return {f"{prefix}/{k}/{n}": float(np.asarray(v)[i]) for k, v in metrics.items() for i, n in enumerate(names)}
+
+
+def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence[Entry] | None = None,
+                       num_devices: int | None = None, mesh=None, stop_after: int | None = None,
+                       quiet: bool = False, validate: bool = True, checkpoint: bool = True,
+                       steps: StepCache | None = None, stabilizer: ShapeStabilizer | None = None
+                       ) -> TrainResult:
+    """Train (resuming from the latest checkpoint in ``workdir``), validate and checkpoint.
+
+    ``entries``: train these variants x seeds as one stacked state (``None``: one model from
+    ``config.seed``). ``validate``: run the val split every ``eval_every_epochs`` epochs and at
+    the end. ``stop_after``: stop after this many steps of this call (tests, benchmarks).
+    ``steps``/``stabilizer``: share compiled steps / padded shapes between runs.
+    """
+    workdir = pathlib.Path(workdir)
+    config_lib.save_config(workdir, config)
+    stacked = entries is not None
+    info = config_lib.dataset_info(config)
+    model_cfg = config_lib.model_config(config, info)
+    train_ds = config_lib.make_dataset(config, config.train_split)
+    val_ds = config_lib.make_dataset(config, config.val_split) if validate and config.val_split else None
+    if len(train_ds) < config.batch_size:
+        raise SystemExit(f"error: the {config.train_split} split has {len(train_ds)} frames, fewer than "
+                         f"batch_size={config.batch_size}")
+    num_steps = config_lib.total_steps(config, len(train_ds))
+    spe = steps_per_epoch(len(train_ds), config.batch_size)
+    mesh = mesh or make_mesh(num_devices)
+    ndev = mesh.devices.size
+
+    # The step and the initial state.
+    loss_cfg = with_frequency_weights(config.loss, train_ds)
+    steps = steps or StepCache()
+    optimizer, _, train_step = steps.get(config, model_cfg, num_steps, mesh, info.ignore_label,
+                                         vmapped=stacked, loss_cfg=loss_cfg)
+    if stacked:
+        names = [e.name for e in entries]
+        state = create_stacked_state(model_cfg, optimizer, [int(config.seed) + e.seed for e in entries])
+        switches = stacked_switches(entries, model_cfg.focal_level)
+    else:
+        names = None
+        state = create_train_state(model_cfg, optimizer, int(config.seed))
+        switches = Switches.full(model_cfg.focal_level)
+    num_entries = len(names) if stacked else 1
+    skipped = np.zeros(num_entries, np.int64)
+
+    # Resume.
+    ckpt = (CheckpointManager(str(workdir), max_to_keep=int(config.keep_checkpoints),
+                              best_metric=None if stacked else "miou") if checkpoint else None)
+    resumed = ckpt.latest_step() if ckpt else None
+    if resumed is not None:
+        if stacked:
+            held = ckpt.restore_meta(resumed).get("entries", names)
+            if held != names:
+                ckpt.close()
+                raise SystemExit(f"error: {workdir}/checkpoints holds entries {held}, not {names}; "
+                                 f"use another --workdir")
+        # newest step that reads back (a damaged one is named and set aside), straight into the
+        # mesh's replicated sharding
+        state, meta = ckpt.restore(target_like=abstract_like(state, NamedSharding(mesh, P())))
+        resumed = int(meta.get("step", np.max(np.asarray(fetch(state.step)))))
+        skipped = np.asarray(meta.get("skipped", skipped), np.int64)
+        if not quiet:
+            what = f"{num_entries} entries" if stacked else "training"
+            print(f"resumed {what} from {workdir}/checkpoints/{resumed} (epoch {meta.get('epoch', '?')})")
+    start = int(np.max(np.asarray(state.step)))
+    state = replicate(fetch(state), mesh)
+    switches = replicate(fetch(switches), mesh)
+    rng = jax.random.PRNGKey(int(config.seed) + 1)
+    evaluator = Evaluator(config, model_cfg, mesh, vmapped=stacked) if val_ds is not None else None
+
+    # The loop.
+    stabilize = stabilizer or ShapeStabilizer(info.ignore_label)
+    raw = train_batches(train_ds, config, model_cfg, ndev, start)
+    batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), spe))
+    writer = MetricWriter(str(workdir), resume_step=start, tensorboard=not stacked)
+    log_every = int(config.log_every_steps)
+    bar = ProgressBar(num_steps, start_step=start, print_every=log_every,
+                      stream=io.StringIO() if quiet else None)
+    end = num_steps if stop_after is None else min(num_steps, start + stop_after)
+    final_loss = np.full(num_entries, np.nan)
+    best: dict = {"miou": float("nan")}
+    last_eval = None
+    pending: list = []                  # device metrics of the steps since the last fetch
+    wait_s, t_log = 0.0, time.perf_counter()
+    t_start = time.perf_counter()
+    first_step_s = float("nan")
+    step = start
+    try:
+        while step < end:
+            t0 = time.perf_counter()
+            host_batch = next(batches)
+            t1 = time.perf_counter()
+            wait_s += t1 - t0
+            state, metrics = train_step(state, shard_batch(host_batch, mesh), rng, switches)
+            if step == start:                 # the compile: wait for it once, to time it
+                jax.block_until_ready(metrics)
+                first_step_s = time.perf_counter() - t1
+            pending.append(metrics)
+            step += 1
+            eval_now = evaluator is not None and (
+                (step % spe == 0 and (step // spe) % int(config.eval_every_epochs) == 0) or step == num_steps)
+            save_now = ckpt is not None and (step % int(config.checkpoint_every_steps) == 0 or eval_now
+                                             or step == end)
+            log_now = step % log_every == 0 or step == end
+            if not (log_now or eval_now or save_now):
+                continue
+
+            # One host transfer for the steps since the last fetch.
+            host = jax.device_get(pending)
+            pending = []
+            for s, m in enumerate(host, start=step - len(host)):
+                finite = np.atleast_1d(np.asarray(m["finite"]) > 0)
+                if not stacked and not finite[0]:
+                    raise NonFiniteLoss(
+                        f"non-finite loss/gradient at step {s} (loss={m['loss']}, grad_norm={m['grad_norm']}); "
+                        f"the state was not updated by it and training stopped at step {step}; the last "
+                        f"good checkpoint is {workdir}/checkpoints/{ckpt.latest_step() if ckpt else None}")
+                skipped += ~finite
+                final_loss = np.where(finite, np.atleast_1d(m["loss"]), final_loss)
+                bar.update(s + 1, loss=float(np.nanmean(m["loss"])), lr=float(np.ravel(m["lr"])[0]),
+                           frames=config.batch_size)
+            if log_now:
+                now = time.perf_counter()
+                writer.write_scalars(step, _scalars(host[-1], names, "train")
+                                     | {"train/data_wait_s": wait_s, "train/step_s": now - t_log - wait_s})
+                wait_s, t_log = 0.0, now
+
+            scores = None
+            if eval_now:
+                variables = {"params": state.params, "batch_stats": state.batch_stats}
+                last_eval = evaluator.evaluate(variables, val_ds, switches=switches,
+                                               votes=int(config.tta_votes), max_frames=int(config.eval_max_frames))
+                if stacked:
+                    writer.write_scalars(step, {f"val/{k}/{n}": r[k] for n, r in zip(names, last_eval)
+                                                for k in ("miou", "macc", "oa")})
+                    if not quiet:
+                        print(f"\nstep {step}: val mIoU " + "  ".join(f"{n} {100 * r['miou']:.1f}"
+                                                                   for n, r in zip(names, last_eval)), flush=True)
+                else:
+                    scores = {k: last_eval[k] for k in ("miou", "macc", "oa")}
+                    writer.write_scalars(step, {f"val/{k}": v for k, v in scores.items()})
+                    if not (best["miou"] >= scores["miou"]):
+                        best = dict(scores, step=step)
+                    if not quiet:
+                        print(f"\nstep {step}: val mIoU {100 * scores['miou']:.1f}  mAcc "
+                              f"{100 * scores['macc']:.1f}  OA {100 * scores['oa']:.1f}", flush=True)
+            if save_now:
+                meta = {"epoch": step // spe, "step": step}
+                if stacked:
+                    meta.update(entries=names, skipped=skipped.tolist())
+                ckpt.save(step, fetch(state), meta=meta, metrics=scores, force=True)
+        if ckpt:
+            ckpt.wait_until_finished()
+    finally:
+        if ckpt:
+            ckpt.close()
+        bar.close()
+        writer.close()
+        batches.close()
+        raw.close()
+    seconds = time.perf_counter() - t_start
+    return TrainResult(state=fetch(state), steps=step, total_steps=num_steps, seconds=seconds,
+                       first_step_s=first_step_s, skipped=skipped, final_loss=final_loss,
+                       compiled_shapes=stabilize.num_shapes, resumed_from=resumed, val=last_eval, best=best,
+                       frames_per_s=(step - start) * config.batch_size / max(seconds, 1e-9))
