@@ -143,53 +143,10 @@ def _real_subtiles(in_rows, out_rows, kernel, num_in, sub):
     return in_s, out_s, k_s, order.astype(jnp.int32), real.sum(dtype=jnp.int32)
 
 
-# Variants side by side (``vmap`` over stacked parameters, one shared rulebook and batch, as in
-# the ablation runs): the batching rules below fold the variant axis into the channels, so one
-# gather and one scatter of ``G * C`` channels serve all ``G`` variants, and the matmul becomes a
-# batched matmul with per-variant weights (``w`` [G, K, C, D]). Without them, vmap would
-# re-gather per variant. ``x`` [N, G * C] holds variant g's channels at ``g * C:(g + 1) * C``.
-
-
-def _w_k(w, k):
-    """The weights of kernel index k: [C, D], or [G, C, D] for grouped weights [G, K, C, D]."""
-    return w[k] if w.ndim == 3 else w[:, k]
-
-
-def _grouped_dot(a, wk):
-    """[R, G * C] @ per-group [G, C, D] -> [R, G * D] (a plain dot when wk is [C, D])."""
-    if wk.ndim == 2:
-        return jnp.dot(a, wk, preferred_element_type=jnp.result_type(a, wk))
-    g, c, d = wk.shape
-    y = lax.dot_general(a.reshape(a.shape[0], g, c), wk, (((2,), (1,)), ((1,), (0,))))   # [G, R, D]
-    return jnp.moveaxis(y, 0, 1).reshape(a.shape[0], g * d)
-
-
-def _grouped_dot_t(a, wk):
-    """[R, G * D] @ per-group [G, C, D].T -> [R, G * C]."""
-    if wk.ndim == 2:
-        return lax.dot_general(a, wk, (((1,), (1,)), ((), ())))
-    g, c, d = wk.shape
-    y = lax.dot_general(a.reshape(a.shape[0], g, d), wk, (((2,), (2,)), ((1,), (0,))))   # [G, R, C]
-    return jnp.moveaxis(y, 0, 1).reshape(a.shape[0], g * c)
-
-
-def _grouped_outer(bx, bg, g):
-    """x.T @ g per group: [R, G * C], [R, G * D] -> [C, D] (g = 0: ungrouped) or [G, C, D]."""
-    if not g:
-        # a dot contracting over the rows of both operands runs at half the speed of a
-        # row-major [C, R] @ [R, D] on XLA:CPU; the barrier keeps the transpose from being
-        # folded back into the dot's dimension numbers (a physical 128 KB copy at C=128).
-        return jnp.dot(_materialize(bx.T), bg)
-    r = bx.shape[0]
-    xt = _materialize(jnp.moveaxis(bx.reshape(r, g, -1), 0, 2))           # [G, C, R]
-    return lax.dot_general(xt, bg.reshape(r, g, -1), (((2,), (0,)), ((0,), (1,))))
-
-
 def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
-    """acc0 [num_out, D] + sum over tiles of scatter(gather(x, in) @ w[k], out).
-    Grouped: w [G, K, C, D], x [N, G * C], acc0 [num_out, G * D]."""
+    """acc0 [num_out, D] + sum over tiles of scatter(gather(x, in) @ w[k], out)."""
     dt = acc0.dtype
-    sub = _sub_tile(in_rows.shape[1], x.shape[1], w.shape[-1])
+    sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     in_s, out_s, k_s, order, n = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub)
     out_ext = _spare_slot(out_s, acc0.shape[0])  # ascending within a tile (sentinel last)
     buf0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
@@ -198,7 +155,7 @@ def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
         acc, buf = carry
         j = order[t]
         buf = lax.dynamic_update_slice(buf, _gather_rows(x, in_s[j]), (0, 0))
-        y = _grouped_dot(buf, _w_k(w, k_s[j])).astype(dt)
+        y = jnp.dot(buf, w[k_s[j]], preferred_element_type=dt)
         return _scatter_add_rows(acc, out_ext[j], y, sorted_rows=True), buf
 
     acc, _ = lax.fori_loop(0, n, body, (acc0, buf0))
@@ -212,14 +169,13 @@ def _materialize(a):
 
 def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
     """Input and weight gradients of :func:`_scan_forward` in one sweep over the tiles."""
-    groups = w.shape[0] if w.ndim == 4 else 0
-    sub = _sub_tile(in_rows.shape[1], x.shape[1], w.shape[-1])
+    sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     g = g.astype(x.dtype)
     in_s, out_s, k_s, order, n = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub)
     in_ext = _spare_slot(in_s, x.shape[0])
     dw0 = jnp.zeros(w.shape, w.dtype)
     bx0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
-    bg0 = jnp.zeros((sub + 1, g.shape[1]), x.dtype)
+    bg0 = jnp.zeros((sub + 1, w.shape[-1]), x.dtype)
 
     def body(t, carry):
         dx, dw, bx, bg = carry
@@ -227,67 +183,23 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
         k = k_s[j]
         bg = lax.dynamic_update_slice(bg, _gather_rows(g, out_s[j]), (0, 0))   # [S+1, D], last row 0
         bx = lax.dynamic_update_slice(bx, _gather_rows(x, in_s[j]), (0, 0))    # [S+1, C], last row 0
-        dxt = _grouped_dot_t(bg, _w_k(w, k))                                   # g @ W[k].T  [S+1, C]
+        dxt = lax.dot_general(bg, w[k], (((1,), (1,)), ((), ())))              # g @ W[k].T  [S+1, C]
         dx = _scatter_add_rows(dx, in_ext[j], dxt.astype(dx.dtype))
-        dwk = _grouped_outer(bx, bg, groups).astype(dw.dtype)                  # x.T @ g  [C, D]
-        dw = dw.at[k].add(dwk) if not groups else dw.at[:, k].add(dwk)
+        # x.T @ g [C, D]: a dot contracting over the rows of both operands runs at half the
+        # speed of a row-major [C, R] @ [R, D] on XLA:CPU; the barrier keeps the transpose from
+        # being folded back into the dot's dimension numbers (a physical 128 KB copy at C=128).
+        dwk = jnp.dot(_materialize(bx.T), bg)
+        dw = dw.at[k].add(dwk.astype(dw.dtype))
         return dx, dw, bx, bg
 
     dx, dw, _, _ = lax.fori_loop(0, n, body, (dx0, dw0, bx0, bg0))
     return dx, dw
 
 
-def _fold(a):
-    """[G, N, C] -> [N, G * C]."""
-    return jnp.moveaxis(a, 0, 1).reshape(a.shape[1], -1)
-
-
-def _unfold(a, g):
-    """[N, G * C] -> [G, N, C]."""
-    return jnp.moveaxis(a.reshape(a.shape[0], g, -1), 1, 0)
-
-
-def _bcast(a, batched, size):
-    return a if batched else jnp.broadcast_to(a, (size,) + a.shape)
-
-
-@jax.custom_batching.custom_vmap
-def _loop_forward(x, w, in_rows, out_rows, kernel, acc0):
-    return _scan_forward(x, w, in_rows, out_rows, kernel, acc0)
-
-
-@_loop_forward.def_vmap
-def _loop_forward_vmap(size, batched, x, w, in_rows, out_rows, kernel, acc0):
-    xb, wb, ib, ob, kb, ab = batched
-    if ib or ob or kb or w.ndim - wb != 3:          # per-variant rulebooks: the generic vmap
-        axes = tuple(0 if b else None for b in batched)
-        return jax.vmap(_scan_forward, in_axes=axes)(x, w, in_rows, out_rows, kernel, acc0), True
-    y = _scan_forward(_fold(_bcast(x, xb, size)), _bcast(w, wb, size), in_rows, out_rows, kernel,
-                      _fold(_bcast(acc0, ab, size)))
-    return _unfold(y, size), True
-
-
-@jax.custom_batching.custom_vmap
-def _loop_backward(x, w, in_rows, out_rows, kernel, g, dx0):
-    return _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0)
-
-
-@_loop_backward.def_vmap
-def _loop_backward_vmap(size, batched, x, w, in_rows, out_rows, kernel, g, dx0):
-    xb, wb, ib, ob, kb, gb, db = batched
-    if ib or ob or kb or w.ndim - wb != 3:
-        axes = tuple(0 if b else None for b in batched)
-        out = jax.vmap(_scan_backward, in_axes=axes)(x, w, in_rows, out_rows, kernel, g, dx0)
-        return out, (True, True)
-    dx, dw = _scan_backward(_fold(_bcast(x, xb, size)), _bcast(w, wb, size), in_rows, out_rows,
-                            kernel, _fold(_bcast(g, gb, size)), _fold(_bcast(dx0, db, size)))
-    return (_unfold(dx, size), dw), (True, True)
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
 def _scan_conv(x, w, in_rows, out_rows, kernel, num_out):
     acc0 = jnp.zeros((num_out, w.shape[-1]), jnp.result_type(x, w))
-    return _loop_forward(x, w, in_rows, out_rows, kernel, acc0)
+    return _scan_forward(x, w, in_rows, out_rows, kernel, acc0)
 
 
 def _scan_conv_fwd(x, w, in_rows, out_rows, kernel, num_out):
@@ -297,7 +209,7 @@ def _scan_conv_fwd(x, w, in_rows, out_rows, kernel, num_out):
 
 def _scan_conv_bwd(num_out, res, g):
     x, w, in_rows, out_rows, kernel = res
-    dx, dw = _loop_backward(x, w, in_rows, out_rows, kernel, g, jnp.zeros(x.shape, x.dtype))
+    dx, dw = _scan_backward(x, w, in_rows, out_rows, kernel, g, jnp.zeros(x.shape, x.dtype))
     return dx, dw, None, None, None
 
 
@@ -308,7 +220,7 @@ _scan_conv.defvjp(_scan_conv_fwd, _scan_conv_bwd)
 def _scan_subm(x, w, in_rows, out_rows, kernel, center):
     """Submanifold conv (output rows = input rows): centre tap dense, the rest from the rulebook."""
     acc0 = jnp.dot(x, w[center], preferred_element_type=jnp.result_type(x, w))
-    return _loop_forward(x, w, in_rows, out_rows, kernel, acc0)
+    return _scan_forward(x, w, in_rows, out_rows, kernel, acc0)
 
 
 def _scan_subm_fwd(x, w, in_rows, out_rows, kernel, center):
@@ -320,7 +232,7 @@ def _scan_subm_bwd(center, res, g):
     x, w, in_rows, out_rows, kernel = res
     gx = g.astype(x.dtype)
     dx0 = lax.dot_general(gx, w[center], (((1,), (1,)), ((), ()))).astype(x.dtype)
-    dx, dw = _loop_backward(x, w, in_rows, out_rows, kernel, gx, dx0)
+    dx, dw = _scan_backward(x, w, in_rows, out_rows, kernel, gx, dx0)
     dwc = lax.dot_general(x, gx, (((0,), (0,)), ((), ())))
     dw = dw.at[center].add(dwc.astype(dw.dtype))
     return dx, dw, None, None, None
