@@ -1,5 +1,18 @@
 """The embedded default: simulated spinning LiDAR street scenes and a small SFPNet that trains on
-a 2-core CPU in minutes (same architecture family: 5 levels, 3 focal levels, global pooling)."""
+a 2-core CPU in minutes (same architecture family: 5 levels, 3 focal levels, global pooling).
+
+Recipe tuned for a short run (240 steps; each choice measured on the simulator's val split):
+* the authors' initialisation (PyTorch/spconv defaults; the model's own, not a config choice);
+* focal loss with inverse-square-root class-frequency weights (``loss.class_weight_power=0.5``):
+  the scene is a long tail (road ~40% of the points, persons and signs ~0.1%); unweighted, the
+  nine small classes stay at 0 IoU in 240 steps;
+* no drop-path (``drop_path_rate=0``): stochastic depth regularises long runs and only slows a
+  240-step one;
+* lr 2e-3 (AdamW, poly decay), 0.2 m voxels (a 32-beam scan is sparse; 0.1 m doubles the step
+  time), batch 2, 10 epochs of 48 frames.
+Measured: val mIoU 27.9 (unweighted, drop-path 0.1) vs 37.7 (this recipe) after 120 steps, 57.0
+after 240 (see README, "The default command").
+"""
 
 from experiments.configs import base
 
@@ -11,13 +24,14 @@ def get_config():
     c.dataset_kwargs.num_frames = 60
     c.dataset_kwargs.seed = 0
     c.voxel_size = 0.2
-    c.model = base.model_config(m=16, layers=(16, 24, 32, 48, 48), block_reps=1, drop_path_rate=0.1)
+    c.model = base.model_config(m=16, layers=(16, 24, 32, 48, 48), block_reps=1, drop_path_rate=0.0)
     c.batch_size = 2
     c.num_epochs = 10
     # Coarser capacity ladder and one epoch read ahead: the run compiles its step ~once.
     c.capacity_growth = 1.5
     c.shape_warmup_batches = 24
     c.optimizer.lr = 2e-3
+    c.loss.class_weight_power = 0.5
     c.checkpoint_every_steps = 50
     c.log_every_steps = 5
     c.eval_every_epochs = 5
