@@ -3,9 +3,28 @@ step (paper configuration and the small default) on a standard simulated frame, 
 pipeline's frames/s, and optionally the embedded default run end to end.
 
     python scripts/bench_train.py [--configs paper,default] [--steps 5] [--json PATH]
+                                  [--profile] [--official DIR [--torch_threads 1]]
                                   [--pipeline] [--default-run]
 
-Each configuration runs in its own subprocess so that peak memory (max RSS) is its own.
+Each configuration runs in its own subprocess so that peak memory (max RSS) is its own. The
+state is replicated on the mesh as the training loop holds it (the step compiles once).
+
+Always reported: the **useful FLOPs** of a step (real pairs and valid rows only, no padding:
+every sparse conv's forward, input gradient and weight gradient, the linear layers) and the
+**MFU** = useful FLOP/s / dense float32 matmul FLOP/s measured in the same process.
+
+``--profile``: a per-module breakdown, per U-Net level (focal convs k3/k5/k7 with their GELU,
+residual convs, down/up, linear layers, BatchNorm+ReLU/LayerNorm, optimizer update; forward
+and backward), every layer jitted alone on the real rulebooks and capacities (read off the
+parameter tree), plus the step's own program cut into forward / forward+backward / whole step.
+
+``--official DIR``: the authors' ``Semantic`` network built from the user's copy of their
+repository (``DIR/model/backbone.py``; never copied into this project), paper configuration,
+trained one step at a time (AdamW, one frame) on the same voxels, with ``--torch_threads``
+torch threads (their spconv CPU path is deterministic with 1). The CPU-only patches are
+applied at import time (stand-ins in ``sys.modules``, spconv's stream getter, the positional
+embedding's device); their files are not edited. Needs torch and spconv (``spconv`` extra).
+
 Target kept here, not in a unit test: ``python -m experiments.train`` (no arguments) finishes
 in at most 15 minutes on a 2-core CPU (``--default-run`` measures it).
 """
@@ -25,19 +44,36 @@ import time
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
-def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str = "float32") -> dict:
-    """Runs inside a subprocess: time the training step of one configuration."""
+def _import_train():
+    """The step and mesh helpers (library modules; older trees kept them in experiments.train)."""
+    try:
+        from sfpnet_jax.train.parallel import make_mesh, replicate, shard_batch
+        from sfpnet_jax.train.state import create_train_state
+        from sfpnet_jax.train.step import create_model, make_train_step
+    except ImportError:  # pragma: no cover - before the move
+        from experiments.train import (create_model, create_train_state, make_mesh, make_train_step,
+                                       replicate, shard_batch)
+    return make_mesh, replicate, shard_batch, create_train_state, create_model, make_train_step
+
+
+def dense_matmul_flops(repeats: int = 5, n: int = 2048) -> float:
+    """Dense float32 matmul FLOP/s of this machine, measured now (the MFU denominator)."""
     import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n), np.float32))
+    f = jax.jit(lambda a: a @ a)
+    return 2 * n**3 / _time(f, a, repeats=repeats)
+
+
+def paper_frame_batch(which: str, voxel_size: float, batch: int, dtype: str):
+    """Config, model config, voxelized frames and the packed host batch of the benchmark."""
     import numpy as np
 
     from experiments import common
     from sfpnet_jax.data import pipeline as input_pipeline
     from sfpnet_jax.data import simulate_frame
-    from sfpnet_jax.model.sfpnet import Switches, count_params
-    from sfpnet_jax.train import make_optimizer
-    from sfpnet_jax.train.parallel import make_mesh, shard_batch
-    from sfpnet_jax.train.state import create_train_state
-    from sfpnet_jax.train.step import create_model, make_train_step
 
     config = common.load_config("synthetic")
     if which == "paper":
@@ -56,17 +92,32 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     pack = input_pipeline.packer(config, model_cfg, 1, False, info.ignore_label)
     host = pack(fv)
     t_host = (time.perf_counter() - t0) / batch
+    return config, info, model_cfg, frames, fv, host, t_host
+
+
+def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str = "float32",
+               profile: bool = False) -> dict:
+    """Runs inside a subprocess: time the training step of one configuration (state replicated
+    on the mesh, as the training loop holds it, so the step compiles once)."""
+    import jax
+    import numpy as np
+
+    from sfpnet_jax.model.sfpnet import Switches, count_params
+    from sfpnet_jax.train import make_optimizer
+
+    make_mesh, replicate, shard_batch, create_train_state, create_model, make_train_step = _import_train()
+    config, info, model_cfg, frames, fv, host, t_host = paper_frame_batch(which, voxel_size, batch, dtype)
     opt_cfg = config.optimizer.copy_and_resolve_references()
     opt_cfg.total_steps = 1000
     opt_cfg.clip_grad_norm = None
     optimizer, schedule = make_optimizer(opt_cfg)
     mesh = make_mesh(1)
     model = create_model(model_cfg)
-    state = create_train_state(model_cfg, optimizer, 0)
+    state = replicate(jax.device_get(create_train_state(model_cfg, optimizer, 0)), mesh)
     step = make_train_step(model, optimizer, schedule, config.loss, info.ignore_label, mesh)
     dev = shard_batch(host, mesh)
-    key = jax.random.PRNGKey(0)
-    sw = Switches.full(model_cfg.focal_level)
+    key = replicate(jax.random.PRNGKey(0), mesh)
+    sw = replicate(Switches.full(model_cfg.focal_level), mesh)
     t0 = time.perf_counter()
     state, m = step(state, dev, key, sw)
     jax.block_until_ready(m)
@@ -78,15 +129,454 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     med = float(np.median(times))
-    return {
+    dense = dense_matmul_flops()
+    host0 = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], host)   # this device's slice
+    params = jax.device_get(state.params)
+    layers = step_layers(model_cfg, params, host0)
+    flops = useful_flops(layers)
+    out = {
         "config": which, "dtype": dtype, "params": count_params(model_cfg), "frames_per_step": batch,
         "points_per_frame": float(np.mean([len(f.points) for f in frames])),
         "voxels_per_frame": float(np.mean([len(v.coords) for v in fv])), "voxel_size": float(config.voxel_size),
-        "first_step_s (compile+run)": compile_s, "step_s_median": med, "frames_per_s": batch / med,
+        "first_step_s (compile+run)": compile_s, "step_s_median": med, "step_s_all": times,
+        "frames_per_s": batch / med,
         "host_prep_s_per_frame": t_host, "host_frames_per_s_per_core": 1.0 / t_host,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "loss": float(m["loss"]),
+        "loss": float(np.asarray(m["loss"])),
+        "useful_gflop": flops["total"] / 1e9, "useful_gflop_parts": {k: v / 1e9 for k, v in flops.items()},
+        "dense_matmul_gflops": dense / 1e9, "mfu": flops["total"] / med / dense,
+        "tile_utilization": tile_utilization(host0),
     }
+    if profile:
+        out["in_situ"] = in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, med)
+    del state
+    if profile:
+        timed = profile_layers(layers, host0, model_cfg)
+        opt_s = profile_optimizer(optimizer, params)
+        prof = profile_table(timed, opt_s, med, dense)
+        prof["in_situ"] = out.pop("in_situ")
+        out["profile"] = prof
+        out["profile_layers"] = [{k: v for k, v in r.items()} for r in timed]
+    return out
+
+
+def in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, step_s: float) -> dict:
+    """The step's own program cut in three, on the loop's state and batch: the forward pass
+    alone, forward + backward (loss and gradients, no update), and the whole step."""
+    import jax
+    import numpy as np
+    from jax.sharding import PartitionSpec as P
+
+    from sfpnet_jax.train.step import make_grad_step
+
+    def forward(state, batch, rng, switches):
+        b = jax.tree_util.tree_map(lambda x: x[0], batch)
+        logits, _ = model.apply({"params": state.params, "batch_stats": state.batch_stats}, b, switches,
+                                train=True, rngs={"dropout": rng}, mutable=["batch_stats"])
+        return logits.sum()
+
+    fwd = jax.jit(jax.shard_map(forward, mesh=mesh, in_specs=(P(), P(mesh.axis_names[0]), P(), P()),
+                                out_specs=P(), check_vma=False))
+    grad = make_grad_step(model, config.loss, info.ignore_label, mesh)
+    t_f = _time(fwd, state, dev, key, sw, repeats=3)
+    t_g = _time(lambda *a: grad(*a).loss, state, dev, key, sw, repeats=3)
+    return {"forward_s": t_f, "forward_backward_s": t_g, "backward_s": t_g - t_f,
+            "step_s": step_s, "update_s": step_s - t_g}
+
+
+def tile_utilization(host) -> dict:
+    """Real pairs / tile slots of every rulebook (slots = the padded tiles the step runs)."""
+    import numpy as np
+
+    out = {}
+    for li, lv in enumerate(host.levels):
+        cap = lv.capacity
+        for name, rb in [(s.name, rb) for s, rb in lv.rulebooks.items()] + [("down", lv.down)]:
+            if rb is None:
+                continue
+            i = np.asarray(rb.in_rows)
+            real = int((i < cap).sum())
+            out[f"level{li + 1}/{name}"] = dict(pairs=real, tiles=int(i.shape[0]),
+                                                utilization=real / max(i.size, 1))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Profile: useful FLOPs and per-module times of the training step
+
+
+def _spec_by_name(level, name: str):
+    """The kernel of a level's rulebooks whose ``KernelSpec.name`` is ``name``."""
+    return next(spec for spec in level.rulebooks if spec.name == name)
+
+
+def _kernel_rulebook(level, volume: int, focal_specs):
+    """The rulebook name of a submanifold kernel of ``volume`` taps at a level."""
+    for spec in focal_specs:
+        if spec.volume == volume:
+            return spec.name
+    return {27: "k3"}[volume]
+
+
+def step_layers(model_cfg, params, host) -> list[dict]:
+    """Every conv / linear / normalisation of the training step, read off the parameter tree
+    (one record per parameterised layer; level = nesting depth of ``u``).
+
+    Fields: level, group (table column), kind (subm/pointwise/down/up/dense/bn/ln), rows (the
+    layer's valid rows), cap (its padded rows), cin, cout, volume, rulebook, pairs (real
+    pairs incl. the centre for submanifold convs), flops (forward; dx and dW cost the same).
+    """
+    import numpy as np
+    from flax.traverse_util import flatten_dict
+
+    flat = flatten_dict(params)
+    levels = host.levels
+    n_valid = [int(np.asarray(lv.valid).sum()) for lv in levels]
+    caps = [lv.capacity for lv in levels]
+
+    def real_pairs(lvl, name):
+        rb = levels[lvl].rulebooks[_spec_by_name(levels[lvl], name)]
+        return int((np.asarray(rb.out_rows) < caps[lvl]).sum())
+
+    out = []
+    for path, leaf in flat.items():
+        names = [str(p) for p in path]
+        if names[-1] not in ("kernel", "scale"):
+            continue
+        lvl = names.count("u")
+        owner = names[-2]
+        rec = dict(path="/".join(names[:-1]), level=lvl, rows=n_valid[lvl], cap=caps[lvl])
+        if names[-1] == "scale":                       # BatchNorm or LayerNorm
+            c = leaf.shape[0]
+            is_ln = owner in ("ln", "norm1", "norm2")
+            if owner == "bn" and names[-3] == "deconv":    # UpPath normalises the coarse level
+                rec.update(level=lvl + 1, rows=n_valid[lvl + 1], cap=caps[lvl + 1])
+            rec.update(group="norm/act", kind="ln" if is_ln else "bn", cin=c, cout=c, flops=0)
+            out.append(rec)
+            continue
+        shape = leaf.shape
+        if owner == "dense":                            # nn.Dense inside our Dense wrapper
+            cin, cout = shape
+            rec.update(group="linear", kind="dense", cin=cin, cout=cout,
+                       flops=2 * rec["rows"] * cin * cout)
+            if names[-2:] == ["dense", "kernel"] and "fc1" in names:
+                rec["gelu"] = cout                      # the MLP's GELU on the hidden layer
+        elif owner in ("conv", "deconv") and shape[0] == 8:
+            k, cin, cout = shape
+            fine = lvl
+            kind = "down" if owner == "conv" else "up"
+            rec.update(group=kind, kind=kind, cin=cin, cout=cout, volume=8, rulebook="down",
+                       rows=n_valid[fine], cap=caps[fine], pairs=n_valid[fine],
+                       coarse_cap=caps[fine + 1], flops=2 * n_valid[fine] * cin * cout)
+        else:
+            k, cin, cout = shape
+            if k == 1:
+                grp = "linear" if owner == "h" else "residual k3"
+                rec.update(group=grp, kind="pointwise", cin=cin, cout=cout, volume=1,
+                           flops=2 * rec["rows"] * cin * cout)
+            else:
+                focal = model_cfg.focal_kernels(lvl) if model_cfg.has_sfp_block(lvl) else ()
+                rb = _kernel_rulebook(lvl, k, focal)
+                pairs = real_pairs(lvl, rb) + n_valid[lvl]
+                is_focal = owner == "ctx"
+                grp = f"focal {rb}" if is_focal else "residual k3"
+                rec.update(group=grp, kind="subm", cin=cin, cout=cout, volume=k, rulebook=rb,
+                           pairs=pairs, bias=is_focal, flops=2 * pairs * cin * cout,
+                           input_layer=names[0] == "input_conv")
+        out.append(rec)
+    return out
+
+
+def useful_flops(layers) -> dict:
+    """Forward, input-gradient and weight-gradient FLOPs on real pairs/rows only (the input
+    conv's input gradient is not needed and not counted)."""
+    fwd = sum(r["flops"] for r in layers)
+    dx = sum(r["flops"] for r in layers if not r.get("input_layer"))
+    return {"forward": fwd, "dx": dx, "dw": fwd, "total": fwd + dx + fwd}
+
+
+def _time(fn, *args, repeats: int) -> float:
+    import jax
+    import numpy as np
+
+    jax.block_until_ready(fn(*args))                   # compile + warm-up
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def profile_layers(layers, host, model_cfg, repeats: int = 3) -> list[dict]:
+    """Time every distinct layer of ``layers`` in isolation (jitted, on the real rulebooks and
+    capacities): forward, and forward + backward (``vjp``); backward = difference."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sfpnet_jax.sparse import ops
+    from sfpnet_jax.sparse.nn import masked_moments
+
+    dev_levels = [jax.tree_util.tree_map(jnp.asarray, lv) for lv in host.levels]
+    specs = [{s.name: s for s in level} for level in model_cfg.kernels_per_level()]
+    rng = np.random.default_rng(0)
+    cache: dict = {}
+
+    def rand(*shape):
+        return jnp.asarray(rng.standard_normal(shape, np.float32) * 0.1)
+
+    def make(r):
+        lv = dev_levels[r["level"]]
+        kind, cin, cout, cap = r["kind"], r["cin"], r["cout"], r["cap"]
+        valid = lv.valid
+        if kind == "subm":
+            spec = _spec_by_name(lv, r["rulebook"])
+            rb = lv.rulebooks[spec]
+            bias = rand(cout) if r.get("bias") else None
+            extra = (lambda y: jax.nn.gelu(y, approximate=False)) if r.get("bias") else (lambda y: y)
+            fn = lambda x, w: extra(ops.subm_conv(x, w, rb, spec, bias))
+            return fn, (rand(cap, cin), rand(r["volume"], cin, cout))
+        if kind == "pointwise":
+            return (lambda x, w: ops.pointwise_conv(x, w)), (rand(cap, cin), rand(cin, cout))
+        if kind == "dense":
+            act = (lambda y: jax.nn.gelu(y, approximate=False)) if r.get("gelu") else (lambda y: y)
+            return (lambda x, w: act(x @ w)), (rand(cap, cin), rand(cin, cout))
+        if kind == "down":
+            rb = lv.down
+            return (lambda x, w: ops.down_conv(x, w, rb, r["coarse_cap"])), (rand(cap, cin), rand(8, cin, cout))
+        if kind == "up":
+            rb = lv.down
+            return (lambda x, w: ops.up_conv(x, w, rb, cap)), (rand(r["coarse_cap"], cin), rand(8, cin, cout))
+        if kind == "bn":
+            def fn(x, s):
+                mean, var, _ = masked_moments(x, valid)
+                return jax.nn.relu(ops.batch_norm(x, mean, var, s, s, 1e-4))
+            return fn, (rand(cap, cin), rand(cin))
+        if kind == "ln":
+            return (lambda x, s: ops.layer_norm(x, s, s)), (rand(cap, cin), rand(cin))
+        raise ValueError(kind)
+
+    out = []
+    for r in layers:
+        key = (r["level"], r["kind"], r["cin"], r["cout"], r.get("rulebook"), r.get("bias"), r.get("gelu"))
+        if key not in cache:
+            fn, args = make(r)
+            fwd = jax.jit(fn)
+
+            def fwd_bwd(*a, fn=fn):
+                y, vjp = jax.vjp(fn, *a)
+                return vjp(jnp.ones_like(y))
+
+            t_f = _time(fwd, *args, repeats=repeats)
+            t_fb = _time(jax.jit(fwd_bwd), *args, repeats=repeats)
+            cache[key] = (t_f, max(t_fb - t_f, 0.0))
+        t_f, t_b = cache[key]
+        out.append(dict(r, fwd_s=t_f, bwd_s=t_b))
+    return out
+
+
+def profile_optimizer(optimizer, params, repeats: int = 3) -> float:
+    """AdamW update + apply + gradient norm + the finite guard of the step, in isolation."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    opt_state = optimizer.init(params)
+    grads = jax.tree_util.tree_map(lambda p: jnp.full_like(p, 1e-3), params)
+
+    @jax.jit
+    def update(params, grads, opt_state):
+        updates, new_opt = optimizer.update(grads, opt_state, params)
+        new_params = optax.apply_updates(params, updates)
+        finite = jnp.isfinite(optax.tree.norm(grads))
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
+        return keep(new_params, params), keep(new_opt, opt_state)
+
+    return _time(update, params, grads, opt_state, repeats=repeats)
+
+
+GROUPS = ("focal k3", "focal k5", "focal k7", "residual k3", "down", "up", "linear", "norm/act")
+
+
+def profile_table(timed, opt_s: float, step_s: float, dense_flops: float) -> dict:
+    """Aggregate per level and group: forward / backward seconds and useful GFLOP."""
+    levels = sorted({r["level"] for r in timed})
+    rows = []
+    for lvl in levels:
+        for g in GROUPS:
+            sel = [r for r in timed if r["level"] == lvl and r["group"] == g]
+            if not sel:
+                continue
+            f = sum(r["fwd_s"] for r in sel)
+            b = sum(r["bwd_s"] for r in sel)
+            fl = sum(r["flops"] for r in sel)
+            fl_all = sum(3 * r["flops"] - (r["flops"] if r.get("input_layer") else 0) for r in sel)
+            rows.append(dict(level=lvl + 1, group=g, layers=len(sel), fwd_ms=1e3 * f, bwd_ms=1e3 * b,
+                             gflop=fl_all / 1e9, fwd_gflop=fl / 1e9,
+                             mfu=(fl_all / max(f + b, 1e-12)) / dense_flops))
+    total_f = sum(r["fwd_s"] for r in timed)
+    total_b = sum(r["bwd_s"] for r in timed)
+    return dict(rows=rows, modules_fwd_s=total_f, modules_bwd_s=total_b, optimizer_s=opt_s,
+                sum_s=total_f + total_b + opt_s, step_s=step_s,
+                unaccounted_s=step_s - (total_f + total_b + opt_s))
+
+
+def print_profile(prof: dict, flops: dict, dense_flops: float, step_s: float) -> None:
+    print(f"\nper-module profile (each layer jitted alone on the real shapes; ms per step, "
+          f"summed over the layers of a group; backward = fwd+bwd - fwd)")
+    print(f"{'level':>5s} {'group':12s} {'layers':>6s} {'fwd ms':>8s} {'bwd ms':>8s} {'bwd/fwd':>7s} "
+          f"{'GFLOP':>7s} {'MFU':>6s}")
+    for r in prof["rows"]:
+        ratio = r["bwd_ms"] / r["fwd_ms"] if r["fwd_ms"] > 0 else float("nan")
+        print(f"{r['level']:5d} {r['group']:12s} {r['layers']:6d} {r['fwd_ms']:8.1f} {r['bwd_ms']:8.1f} "
+              f"{ratio:7.2f} {r['gflop']:7.1f} {r['mfu']:6.1%}")
+    by_level = {}
+    for r in prof["rows"]:
+        by_level.setdefault(r["level"], [0.0, 0.0, 0.0])
+        by_level[r["level"]][0] += r["fwd_ms"]
+        by_level[r["level"]][1] += r["bwd_ms"]
+        by_level[r["level"]][2] += r["gflop"]
+    for lvl, (f, b, g) in by_level.items():
+        print(f"{lvl:5d} {'(level)':12s} {'':6s} {f:8.1f} {b:8.1f} {b / max(f, 1e-9):7.2f} {g:7.1f}")
+    print(f"modules fwd {prof['modules_fwd_s'] * 1e3:.0f} ms + bwd {prof['modules_bwd_s'] * 1e3:.0f} ms "
+          f"+ optimizer update {prof['optimizer_s'] * 1e3:.0f} ms = {prof['sum_s'] * 1e3:.0f} ms; "
+          f"measured step {step_s * 1e3:.0f} ms (unaccounted {prof['unaccounted_s'] * 1e3:.0f} ms: loss, "
+          "residual adds, concatenations, copies, fusion differences)")
+    if "in_situ" in prof:
+        s = prof["in_situ"]
+        print(f"in the step's own program: forward {s['forward_s']:.2f} s, backward {s['backward_s']:.2f} s, "
+              f"optimizer update and the rest {s['update_s']:.2f} s (step {s['step_s']:.2f} s)")
+    print(f"useful FLOP per step: {flops['total'] / 1e9:.1f} GFLOP (forward {flops['forward'] / 1e9:.1f}, "
+          f"dx {flops['dx'] / 1e9:.1f}, dW {flops['dw'] / 1e9:.1f}); dense f32 matmul {dense_flops / 1e9:.0f} "
+          f"GFLOP/s; MFU {flops['total'] / step_s / dense_flops:.1%}")
+
+
+# --------------------------------------------------------------------------------------------
+# The authors' network (their code, from the user's copy; never part of this project)
+
+
+def _patch_official_imports() -> None:
+    """Make the authors' code import and run on a CPU-only torch, without editing their files:
+    a ``scatter_mean`` stand-in for ``torch_scatter`` (no CPU wheel here), ``timm``'s DropPath
+    (the only thing they use from it), and spconv's CUDA stream getter on the CPU path."""
+    import types
+
+    import torch
+
+    if "torch_scatter" not in sys.modules:
+        def scatter_mean(src, index, dim=0):
+            n = int(index.max()) + 1 if index.numel() else 0
+            out = torch.zeros((n,) + src.shape[1:], dtype=src.dtype).index_add_(dim, index, src)
+            cnt = torch.zeros(n, dtype=src.dtype).index_add_(0, index, torch.ones_like(index, dtype=src.dtype))
+            return out / cnt.clamp(min=1).view(-1, *([1] * (src.dim() - 1)))
+
+        sys.modules["torch_scatter"] = types.SimpleNamespace(scatter_mean=scatter_mean)
+    try:
+        import timm.models.layers  # noqa: F401
+    except ImportError:
+        class DropPath(torch.nn.Module):
+            def __init__(self, drop_prob=0.0):
+                super().__init__()
+                self.drop_prob = float(drop_prob)
+
+            def forward(self, x):
+                if self.drop_prob == 0.0 or not self.training:
+                    return x
+                keep = 1.0 - self.drop_prob
+                mask = x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep)
+                return x * mask / keep
+
+        layers = types.ModuleType("timm.models.layers")
+        layers.DropPath = DropPath
+        models = types.ModuleType("timm.models")
+        models.layers = layers
+        timm = types.ModuleType("timm")
+        timm.models = models
+        sys.modules.update({"timm": timm, "timm.models": models, "timm.models.layers": layers})
+    from spconv.pytorch import cppcore
+    import spconv.pytorch.ops as spops
+
+    cppcore.get_current_stream = lambda: 0
+    spops.get_current_stream = lambda: 0
+
+
+def official_bench(official_dir: str, steps: int, voxel_size: float, threads: int) -> dict:
+    """Runs inside a subprocess: the authors' ``Semantic`` network, paper configuration, one
+    frame (the same voxels as ours), AdamW; median train step after warm-up."""
+    import numpy as np
+    import torch
+
+    _patch_official_imports()
+    sys.path.insert(0, str(pathlib.Path(official_dir).resolve()))
+    from model import backbone                                  # the user's copy of their code
+    import spconv.pytorch as spconv
+
+    orig_pe = backbone.Cosine_aug.forward
+
+    def cpu_pe(self, xyz):
+        # theirs moves a tensor to xyz.get_device(), which is -1 for a CPU tensor
+        if xyz.get_device() < 0:
+            xyz = xyz.view_as(xyz)
+            xyz.get_device = lambda: "cpu"
+        return orig_pe(self, xyz)
+
+    backbone.Cosine_aug.forward = cpu_pe
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    config, info, mc, frames, fv, host, _ = paper_frame_batch("paper", voxel_size, 1, "float32")
+    host0 = _first_device(host)
+    lv = host0.levels[0]
+    n = int(np.asarray(lv.valid).sum())
+    coords = np.asarray(lv.coords)[:n].astype(np.int64)
+    coords[:, 1:] -= coords[:, 1:].min(0)
+    feats = np.asarray(host0.feats)[:n]
+    labels = np.asarray(host0.labels)[:n].astype(np.int64)
+    net = backbone.Semantic(
+        input_c=mc.input_c, m=mc.m, classes=mc.classes, block_reps=mc.block_reps, layers=list(mc.layers),
+        focal_r=[list(x) for x in mc.focal_r], focal_th=[list(x) for x in mc.focal_th],
+        focal_h=[list(x) for x in mc.focal_h], drop_path_rate=mc.drop_path_rate,
+        unet_layers=list(mc.unet_layers))
+    net.train()
+    opt_cfg = config.optimizer
+    opt = torch.optim.AdamW(net.parameters(), lr=float(opt_cfg.lr), weight_decay=float(opt_cfg.weight_decay))
+    idx = torch.from_numpy(coords.astype(np.int32))
+    shape = (coords[:, 1:].max(0) + 1).tolist()
+    f_t = torch.from_numpy(feats)
+    xyz = torch.from_numpy(feats[:, :3].copy())
+    batch_ids = torch.zeros(n, dtype=torch.long)
+    y = torch.from_numpy(labels)
+    loss_fn = torch.nn.CrossEntropyLoss(ignore_index=int(info.ignore_label))
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        st = spconv.SparseConvTensor(f_t, idx, shape, 1)
+        loss = loss_fn(net(st, xyz, batch_ids), y)
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    t0 = time.perf_counter()
+    step()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        loss = step()
+        times.append(time.perf_counter() - t0)
+    return {"config": "official", "torch_threads": threads, "torch": torch.__version__,
+            "spconv": __import__("spconv").__version__, "voxels_per_frame": float(n),
+            "params": sum(p.numel() for p in net.parameters()), "first_step_s": first,
+            "step_s_median": float(np.median(times)), "step_s_all": times, "loss": loss,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "loss_fn": "cross-entropy (theirs trains with their own loss; the loss is negligible in time)"}
+
+
+def _first_device(host):
+    import jax
+    import numpy as np
+
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[0], host)
 
 
 def pipeline_bench(num_batches: int) -> dict:
@@ -131,17 +621,31 @@ def main(argv=None) -> int:
     ap.add_argument("--pipeline", action="store_true", help="also measure the input pipeline")
     ap.add_argument("--default-run", action="store_true", help="also run the default training end to end")
     ap.add_argument("--dtype", default="float32", help="compute dtype: float32 or bfloat16")
+    ap.add_argument("--profile", action="store_true",
+                    help="per-module time breakdown of the step (per level, forward/backward)")
+    ap.add_argument("--official", default=None, metavar="DIR",
+                    help="also time the authors' network from DIR (their repository: model/backbone.py) "
+                         "on the same voxels; needs torch and spconv (the 'spconv' extra)")
+    ap.add_argument("--torch_threads", type=int, default=1,
+                    help="torch threads for --official (spconv's CPU path is deterministic with 1)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--_official", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args._official:
+        print("RESULT" + json.dumps(official_bench(args._official, args.steps, args.paper_voxel_size,
+                                                   args.torch_threads)))
+        return 0
     if args._child:
         print("RESULT" + json.dumps(step_bench(args._child, args.steps, args.paper_voxel_size, args.batch,
-                                               args.dtype)))
+                                               args.dtype, args.profile)))
         return 0
     results = []
     for which in args.configs.split(","):
         cmd = [sys.executable, __file__, "--_child", which, "--steps", str(args.steps), "--batch", str(args.batch),
                "--paper_voxel_size", str(args.paper_voxel_size), "--dtype", args.dtype]
+        if args.profile:
+            cmd.append("--profile")
         res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=dict(os.environ))
         if res.returncode != 0:
             print(res.stderr[-2000:], file=sys.stderr)
@@ -150,15 +654,43 @@ def main(argv=None) -> int:
         results.append(json.loads(res.stdout.split("RESULT")[-1]))
     print(f"compute dtype: {args.dtype}")
     print(f"{'config':8s} {'params':>12s} {'voxels':>8s} {'step s':>8s} {'frames/s':>9s} {'compile s':>10s} "
-          f"{'peak MB':>9s} {'host s/frame':>12s}")
+          f"{'peak MB':>9s} {'host s/frame':>12s} {'GFLOP':>7s} {'MFU':>6s}")
     for r in results:
         if "error" in r:
             print(f"{r['config']:8s} ERROR")
             continue
         print(f"{r['config']:8s} {r['params']:12,d} {r['voxels_per_frame']:8.0f} {r['step_s_median']:8.2f} "
               f"{r['frames_per_s']:9.2f} {r['first_step_s (compile+run)']:10.1f} {r['peak_rss_mb']:9.0f} "
-              f"{r['host_prep_s_per_frame']:12.2f}")
+              f"{r['host_prep_s_per_frame']:12.2f} {r['useful_gflop']:7.1f} {r['mfu']:6.1%}")
+    for r in results:
+        if "error" in r:
+            continue
+        print(f"{r['config']}: useful FLOP per step {r['useful_gflop']:.1f} GFLOP (real pairs only: convs "
+              f"forward + dx + dW, linear layers); dense f32 matmul {r['dense_matmul_gflops']:.0f} GFLOP/s "
+              f"in the same run; MFU {r['mfu']:.1%}; steps {', '.join(f'{t:.2f}' for t in r['step_s_all'])} s")
+        if "profile" in r:
+            print_profile(r["profile"], {k: v * 1e9 for k, v in r["useful_gflop_parts"].items()},
+                          r["dense_matmul_gflops"] * 1e9, r["step_s_median"])
     out = {"steps": results}
+    if args.official:
+        cmd = [sys.executable, __file__, "--_official", args.official, "--steps", str(args.steps),
+               "--paper_voxel_size", str(args.paper_voxel_size), "--torch_threads", str(args.torch_threads)]
+        res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=dict(os.environ))
+        if res.returncode != 0:
+            print(res.stderr[-3000:], file=sys.stderr)
+            out["official"] = {"error": res.stderr[-1000:]}
+        else:
+            off = out["official"] = json.loads(res.stdout.split("RESULT")[-1])
+            print(f"authors' network ({args.official}; torch {off['torch']}, spconv {off['spconv']}, "
+                  f"{off['torch_threads']} torch thread(s)): {off['params']:,d} params, {off['voxels_per_frame']:.0f} "
+                  f"voxels, train step {off['step_s_median']:.2f} s median (steps "
+                  f"{', '.join(f'{t:.2f}' for t in off['step_s_all'])}), peak {off['peak_rss_mb']:.0f} MB")
+            for r in results:
+                if r.get("config") == "paper" and "step_s_median" in r:
+                    ratio = r["step_s_median"] / off["step_s_median"]
+                    out["paper_over_official"] = ratio
+                    print(f"paper config: ours {r['step_s_median']:.2f} s / theirs {off['step_s_median']:.2f} s "
+                          f"= {ratio:.2f}x (target <= 0.5x)")
     if args.pipeline:
         out["pipeline"] = pipeline_bench(10)
         print(f"input pipeline (default config): {out['pipeline']['pipeline_frames_per_s']:.2f} frames/s "
