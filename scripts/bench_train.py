@@ -149,12 +149,14 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     }
     if profile:
         out["in_situ"] = in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, med)
+        out["trace"] = trace_categories(lambda: step(state, dev, key, sw)[1])
     del state
     if profile:
         timed = profile_layers(layers, host0, model_cfg)
         opt_s = profile_optimizer(optimizer, params)
         prof = profile_table(timed, opt_s, med, dense)
         prof["in_situ"] = out.pop("in_situ")
+        prof["trace"] = out.pop("trace")
         out["profile"] = prof
         out["profile_layers"] = [{k: v for k, v in r.items()} for r in timed]
     return out
@@ -182,6 +184,35 @@ def in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, ste
     t_g = _time(lambda *a: grad(*a).loss, state, dev, key, sw, repeats=3)
     return {"forward_s": t_f, "forward_backward_s": t_g, "backward_s": t_g - t_f,
             "step_s": step_s, "update_s": step_s - t_g}
+
+
+def trace_categories(fn, *args, top: int = 16) -> list[dict]:
+    """One call of ``fn`` under the JAX profiler; XLA:CPU thunk time summed by HLO op category
+    (name without its number). Nested thunks (a while loop's body) also count inside their loop,
+    so the rows overlap; they say which kinds of op the time is in, not a partition."""
+    import collections
+    import glob
+    import re
+    import tempfile
+
+    import jax
+
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            jax.block_until_ready(fn(*args))
+        data = jax.profiler.ProfileData.from_file(glob.glob(f"{d}/**/*.xplane.pb", recursive=True)[0])
+        tot, cnt = collections.Counter(), collections.Counter()
+        for plane in data.planes:
+            for line in plane.lines:
+                if "XLAEigen" not in line.name:
+                    continue
+                for ev in line.events:
+                    if ev.name.startswith(("ThunkExecutor", "SlinkyThreadPool")):
+                        continue
+                    c = re.sub(r"[._]\d+$", "", ev.name)
+                    tot[c] += ev.duration_ns
+                    cnt[c] += 1
+    return [dict(op=k, ms=v / 1e6, count=cnt[k]) for k, v in tot.most_common(top)]
 
 
 def tile_utilization(host) -> dict:
@@ -447,6 +478,10 @@ def print_profile(prof: dict, flops: dict, dense_flops: float, step_s: float) ->
         s = prof["in_situ"]
         print(f"in the step's own program: forward {s['forward_s']:.2f} s, backward {s['backward_s']:.2f} s, "
               f"optimizer update and the rest {s['update_s']:.2f} s (step {s['step_s']:.2f} s)")
+    if "trace" in prof:
+        print("XLA:CPU thunk time of one traced step by op kind (loops include their bodies, so rows overlap):")
+        for t in prof["trace"]:
+            print(f"  {t['ms']:9.1f} ms  x{t['count']:6d}  {t['op']}")
     print(f"useful FLOP per step: {flops['total'] / 1e9:.1f} GFLOP (forward {flops['forward'] / 1e9:.1f}, "
           f"dx {flops['dx'] / 1e9:.1f}, dW {flops['dw'] / 1e9:.1f}); dense f32 matmul {dense_flops / 1e9:.0f} "
           f"GFLOP/s; MFU {flops['total'] / step_s / dense_flops:.1%}")
