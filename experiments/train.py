@@ -47,7 +47,8 @@ def define_flags(fv: flags.FlagValues) -> None:
                         "is not given", flag_values=fv)
     flags.DEFINE_string("data_root", None, "the dataset's root folder (config.data_root)", flag_values=fv)
     flags.DEFINE_string("workdir", None, "default: runs/<dataset>", flag_values=fv)
-    flags.DEFINE_integer("num_devices", None, "default: all local devices", flag_values=fv)
+    flags.DEFINE_integer("num_devices", None, "default: all devices (of every process with --distributed)",
+                         flag_values=fv)
     flags.DEFINE_bool("distributed", False, "call jax.distributed.initialize() first (multi-host; see README)",
                       flag_values=fv)
 
@@ -82,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     workdir = args.workdir or f"runs/{config.dataset}"
     try:
         result = train_and_evaluate(config, workdir, num_devices=args.num_devices)
-        print_summary(result, workdir)
+        if jax.process_index() == 0:          # many hosts: the summary once
+            print_summary(result, workdir)
     except NonFiniteLoss as e:
         print(f"error: {e}", file=sys.stderr)
         return 3

@@ -152,12 +152,15 @@ def policy_from_config(config) -> CapacityPolicy:
     return CapacityPolicy(growth=float(config.capacity_growth))
 
 
-def packer(config, model_cfg: SFPNetConfig, num_devices: int, with_points: bool, ignore_label: int) -> Packer:
-    """The packer of an experiment config: ``batch_size`` frames over ``num_devices`` devices."""
-    if config.batch_size % num_devices:
-        raise SystemExit(f"error: batch_size={config.batch_size} is not divisible by {num_devices} devices")
+def packer(config, model_cfg: SFPNetConfig, num_devices: int, with_points: bool, ignore_label: int,
+           frames: int | None = None) -> Packer:
+    """The packer of an experiment config: ``frames`` (default ``batch_size``) frames over
+    ``num_devices`` devices."""
+    frames = int(config.batch_size if frames is None else frames)
+    if frames % num_devices:
+        raise SystemExit(f"error: batch_size={frames} is not divisible by {num_devices} devices")
     return Packer(kernels=tuple(tuple(k) for k in model_cfg.kernels_per_level()), num_devices=num_devices,
-                  frames_per_device=config.batch_size // num_devices, tile=int(config.tile),
+                  frames_per_device=frames // num_devices, tile=int(config.tile),
                   policy=policy_from_config(config), ignore_label=ignore_label, with_points=with_points)
 
 
@@ -167,10 +170,23 @@ def steps_per_epoch(num_frames: int, batch_size: int) -> int:
 
 
 def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, start_step: int,
-                  num_workers: int | None = None) -> Iterator[SparseBatch]:
-    """Endless training batches from global step ``start_step`` on (drop-remainder epochs)."""
+                  num_workers: int | None = None, *, shard: int = 0, num_shards: int = 1
+                  ) -> Iterator[SparseBatch]:
+    """Endless training batches from global step ``start_step`` on (drop-remainder epochs).
+
+    ``num_shards > 1`` (one shard per process): the global batch of ``batch_size`` frames is
+    split into ``num_shards`` equal consecutive parts and this iterator reads, augments,
+    voxelizes and packs only part ``shard``, over its ``num_devices`` devices. The global order
+    and each frame's augmentation are the same for every split (a function of
+    ``(seed, epoch)`` and the frame's position), so a run over several processes sees exactly
+    the frames of a one-process run, and resumes exactly.
+    """
     spe = steps_per_epoch(len(dataset), config.batch_size)
-    pack = packer(config, model_cfg, num_devices, False, dataset.info.ignore_label)
+    if config.batch_size % num_shards or not 0 <= shard < num_shards:
+        raise SystemExit(f"error: batch_size={config.batch_size} does not split into {num_shards} "
+                         f"process shards (shard {shard})")
+    local = config.batch_size // num_shards
+    pack = packer(config, model_cfg, num_devices, False, dataset.info.ignore_label, frames=local)
     aug = Augment.from_config(config.augment)
     vox = Voxelizer(float(config.voxel_size), True, int(config.voxel_max), tuple(config.point_range))
     workers = config.num_workers if num_workers is None else num_workers
@@ -179,8 +195,10 @@ def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, st
         ds = (grain.MapDataset.source(dataset)
               .shuffle(seed=int(config.seed) * 1000 + epoch)
               .random_map(FrameTransform(aug, vox), seed=int(config.seed) * 1000 + epoch)
-              .batch(config.batch_size, drop_remainder=True, batch_fn=pack))
-        ds = ds[offset:spe]
+              .batch(local, drop_remainder=True, batch_fn=list))
+        # element k holds frames [k * local, (k + 1) * local) of the epoch: step s's part of this
+        # shard is element s * num_shards + shard (lazy: only these frames are transformed)
+        ds = ds[shard:spe * num_shards:num_shards][offset:spe].map(pack)
         it = ds.to_iter_dataset()
         if workers > 0:
             it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,

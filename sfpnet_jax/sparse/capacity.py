@@ -212,12 +212,17 @@ class ShapeStabilizer:
 
     Capacities then only grow, so a training run compiles a few times early on and then never
     again (each new shape costs a full XLA compilation). Deterministic for a fixed batch order.
+
+    ``agree``: called on the template before each batch is re-padded and returns the template
+    to use (e.g. ``sfpnet_jax.train.parallel.agree_shapes``: the maximum over processes, so
+    every process pads its part of a batch to the same shapes).
     """
 
-    def __init__(self, ignore_label: int = 255):
+    def __init__(self, ignore_label: int = 255, agree=None):
         self.template: SparseBatch | None = None
         self.ignore_label = ignore_label
         self.signatures: set = set()
+        self.agree = agree
 
     def observe(self, batch: SparseBatch) -> None:
         """Grow the template to cover ``batch``."""
@@ -246,6 +251,8 @@ class ShapeStabilizer:
 
     def __call__(self, batch: SparseBatch) -> SparseBatch:
         self.observe(batch)
+        if self.agree is not None:
+            self.template = self.agree(self.template)
         stacked = batch.feats.ndim == 3      # batches with a leading device axis
         if stacked:
             per_dev = [jax.tree_util.tree_map(lambda x, i=i: np.asarray(x)[i], batch)

@@ -7,6 +7,12 @@ fetched every ``config.log_every_steps`` steps (and before validating or checkpo
 one transfer. A step with a non-finite loss or gradient leaves the state unchanged (the step's
 own guard); a single-model run then stops at the next fetch with :class:`NonFiniteLoss`
 naming that step, a stacked run counts it in that entry's ``skipped`` and goes on.
+
+Across processes (``jax.distributed``): every process runs this function with the same
+arguments. Each builds only its own devices' part of every training batch (the global order is
+unchanged), the padded shapes are agreed across processes, every process takes part in the
+checkpoint saves and restores, and process 0 alone writes the config, the metrics and
+TensorBoard and shows progress.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from sfpnet_jax.train.checkpoint import CheckpointManager, abstract_like
 from sfpnet_jax.train.evaluator import Evaluator
 from sfpnet_jax.train.log_utils import MetricWriter, ProgressBar
 from sfpnet_jax.train.losses import with_frequency_weights
-from sfpnet_jax.train.parallel import fetch, make_mesh, replicate, shard_batch
+from sfpnet_jax.train.parallel import agree_shapes, fetch, make_mesh, process_shard, replicate, shard_batch
 from sfpnet_jax.train.state import TrainState, create_train_state
 from sfpnet_jax.train.step import create_model, make_train_step
 from sfpnet_jax.train.variants import Entry, create_stacked_state, stacked_switches
@@ -82,6 +88,16 @@ class TrainResult:
     frames_per_s: float = float("nan")
 
 
+class _NoWriter:
+    """The metric writer of processes other than 0."""
+
+    def write_scalars(self, step: int, scalars: dict) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def _scalars(metrics: dict, names: Sequence[str] | None, prefix: str) -> dict[str, float]:
     if names is None:
         return {f"{prefix}/{k}": float(v) for k, v in metrics.items()}
@@ -101,7 +117,10 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     ``steps``/``stabilizer``: share compiled steps / padded shapes between runs.
     """
     workdir = pathlib.Path(workdir)
-    config_lib.save_config(workdir, config)
+    main = jax.process_index() == 0
+    quiet = quiet or not main
+    if main:
+        config_lib.save_config(workdir, config)
     stacked = entries is not None
     info = config_lib.dataset_info(config)
     model_cfg = config_lib.model_config(config, info)
@@ -158,9 +177,13 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
 
     # The loop.
     stabilize = stabilizer or ShapeStabilizer(info.ignore_label)
-    raw = train_batches(train_ds, config, model_cfg, ndev, start)
+    if jax.process_count() > 1 and stabilize.agree is None:
+        stabilize.agree = agree_shapes        # equal padded shapes on every process
+    shard, num_shards, local_devices = process_shard(mesh)
+    raw = train_batches(train_ds, config, model_cfg, local_devices, start, shard=shard, num_shards=num_shards)
     batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), spe))
-    writer = MetricWriter(str(workdir), resume_step=start, tensorboard=not stacked)
+    writer = (MetricWriter(str(workdir), resume_step=start, tensorboard=not stacked) if main
+              else _NoWriter())
     log_every = int(config.log_every_steps)
     bar = ProgressBar(num_steps, start_step=start, print_every=log_every,
                       stream=io.StringIO() if quiet else None)
@@ -236,7 +259,8 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
                 meta = {"epoch": step // spe, "step": step}
                 if stacked:
                     meta.update(entries=names, skipped=skipped.tolist())
-                ckpt.save(step, fetch(state), meta=meta, metrics=scores, force=True)
+                # every process, with the global (replicated) arrays: orbax writes one copy
+                ckpt.save(step, state, meta=meta, metrics=scores, force=True)
         if ckpt:
             ckpt.wait_until_finished()
     finally:
