@@ -10,6 +10,7 @@ import json
 import pathlib
 import re
 import sys
+import weakref
 from typing import Any, Callable, Sequence
 
 import ml_collections
@@ -60,6 +61,10 @@ def define_config_flag(flag_values: flags.FlagValues, argv: Sequence[str], defau
         sys_argv=["prog", *argv])
 
 
+# FlagValues whose --config was filled in from the command's default (not given by the user).
+_DEFAULTED_CONFIG: "weakref.WeakSet[flags.FlagValues]" = weakref.WeakSet()
+
+
 def parse_command_line(argv: Sequence[str] | None, define: Callable[[flags.FlagValues], None], *,
                        doc: str = "", default_config: Callable[[flags.FlagValues], str] | None = None,
                        positional: bool = False):
@@ -80,6 +85,7 @@ def parse_command_line(argv: Sequence[str] | None, define: Callable[[flags.FlagV
             define(pre)
             parse_flags(pre, [a for a in argv if not re.match(r"^--?(no)?config\.", a)], doc=doc)  # noqa
             argv = [f"--config={default_config(pre)}"] + argv
+            _DEFAULTED_CONFIG.add(fv)
         define_config_flag(fv, argv, None)
     rest = parse_flags(fv, argv, doc=doc)
     if positional:
@@ -215,7 +221,7 @@ def experiment_config(fv: flags.FlagValues) -> ml_collections.ConfigDict:
     """The config of a model-loading command: ``--config`` (or ``--dataset``'s), except that a
     ``--workdir`` without ``--config`` gives the workdir's config; ``--config.*`` overrides and
     ``--data_root`` on top; validated for evaluation."""
-    given = fv["config"].present
+    given = fv["config"].present and fv not in _DEFAULTED_CONFIG
     config = fv.config
     if fv.workdir and not given and (pathlib.Path(fv.workdir) / CONFIG_FILE).exists():
         wd = load_workdir_config(fv.workdir)

@@ -633,18 +633,55 @@ def pipeline_bench(num_batches: int) -> dict:
     return {"pipeline_frames_per_s": num_batches * config.batch_size / dt, "workers": int(config.num_workers)}
 
 
-def default_run() -> dict:
-    with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
-        res = subprocess.run([sys.executable, "-m", "experiments.train", f"--workdir={d}/run"], cwd=REPO,
-                             capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        miou = None
-        for line in res.stdout.splitlines():
-            if line.startswith("final val mIoU"):
-                miou = float(line.split(":")[1])
-        return {"default_run_wall_s": wall, "default_run_val_miou": miou, "returncode": res.returncode,
-                "target_s": 900, "meets_target": wall <= 900 and res.returncode == 0}
+def default_run(workdir: str | None = None, plot: str | None = None) -> dict:
+    """``python -m experiments.train`` as a newcomer runs it: fresh data and XLA caches (data
+    generation and every compilation count), then the per-class IoU of its final checkpoint
+    (``experiments.evaluate``, not timed) and the learning curve from ``metrics.jsonl``."""
+    from sfpnet_jax.train import read_jsonl
+
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="sfpnet_default_run_"))
+    wd = pathlib.Path(workdir) if workdir else tmp / "run"
+    env = dict(os.environ, SFPNET_JAX_CACHE_DIR=str(tmp / "data"), SFPNET_JAX_XLA_CACHE=str(tmp / "xla"))
+    launched = time.time()
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "experiments.train", f"--workdir={wd}"], cwd=REPO,
+                         capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        print(res.stderr[-3000:], file=sys.stderr)
+        return {"default_run_wall_s": wall, "returncode": res.returncode, "meets_target": False}
+    records = read_jsonl(str(wd / "metrics.jsonl"))
+    loss = [(r["time"] - launched, r["train/loss"]) for r in records if "train/loss" in r]
+    val = [(r["time"] - launched, r["step"], r["val/miou"]) for r in records if "val/miou" in r]
+    ev_json = wd / "eval_final.json"
+    subprocess.run([sys.executable, "-m", "experiments.evaluate", f"--workdir={wd}", f"--out={ev_json}"],
+                   cwd=REPO, capture_output=True, text=True, env=env, check=True)
+    ev = json.loads(ev_json.read_text())
+    per_class = {n: ev["iou"][n] for n in ev["iou"]} if isinstance(ev.get("iou"), dict) else ev.get("iou")
+    ious = list(per_class.values()) if isinstance(per_class, dict) else list(per_class or [])
+    miou = ev.get("miou")
+    out = {"default_run_wall_s": wall, "default_run_val_miou": miou, "per_class_iou": per_class,
+           "every_class_nonzero": bool(ious) and all((v or 0) > 0 for v in ious),
+           "val_curve": val, "loss_curve": loss, "returncode": res.returncode,
+           "target_s": 900, "target_miou": 0.5}
+    out["meets_target"] = bool(wall <= 900 and miou is not None and miou >= 0.5 and out["every_class_nonzero"])
+    if plot:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        ax.plot([t / 60 for t, _ in loss], [v for _, v in loss], color="tab:blue", lw=1)
+        ax.set_xlabel("wall time (min, data generation and compilation included)")
+        ax.set_ylabel("train loss (focal)", color="tab:blue")
+        ax2 = ax.twinx()
+        ax2.plot([t / 60 for t, _, _ in val], [100 * v for _, _, v in val], "o-", color="tab:red")
+        ax2.set_ylabel("val mIoU (%)", color="tab:red")
+        ax2.axhline(50, color="tab:red", ls=":", lw=0.8)
+        ax.set_title(f"python -m experiments.train: {wall / 60:.1f} min, val mIoU {100 * (miou or 0):.1f}")
+        fig.tight_layout()
+        fig.savefig(plot, dpi=110)
+    return out
 
 
 def main(argv=None) -> int:
@@ -655,6 +692,8 @@ def main(argv=None) -> int:
     ap.add_argument("--paper_voxel_size", type=float, default=0.1)
     ap.add_argument("--pipeline", action="store_true", help="also measure the input pipeline")
     ap.add_argument("--default-run", action="store_true", help="also run the default training end to end")
+    ap.add_argument("--default-run-plot", default=None, help="learning-curve PNG of --default-run")
+    ap.add_argument("--default-run-workdir", default=None, help="keep --default-run's workdir here")
     ap.add_argument("--dtype", default="float32", help="compute dtype: float32 or bfloat16")
     ap.add_argument("--profile", action="store_true",
                     help="per-module time breakdown of the step (per level, forward/backward)")
@@ -676,7 +715,7 @@ def main(argv=None) -> int:
                                                args.dtype, args.profile)))
         return 0
     results = []
-    for which in args.configs.split(","):
+    for which in [c for c in args.configs.split(",") if c]:
         cmd = [sys.executable, __file__, "--_child", which, "--steps", str(args.steps), "--batch", str(args.batch),
                "--paper_voxel_size", str(args.paper_voxel_size), "--dtype", args.dtype]
         if args.profile:
@@ -731,9 +770,12 @@ def main(argv=None) -> int:
         print(f"input pipeline (default config): {out['pipeline']['pipeline_frames_per_s']:.2f} frames/s "
               f"with {out['pipeline']['workers']} workers")
     if args.default_run:
-        out["default_run"] = default_run()
-        print(f"default run: {out['default_run']['default_run_wall_s']:.0f} s, val mIoU "
-              f"{out['default_run']['default_run_val_miou']}, target <= 900 s: {out['default_run']['meets_target']}")
+        dr = out["default_run"] = default_run(args.default_run_workdir, args.default_run_plot)
+        if dr.get("per_class_iou"):
+            print("\n".join(f"  {n:14s} {100 * (v or 0):5.1f}" for n, v in dr["per_class_iou"].items()))
+        print(f"default run: {dr['default_run_wall_s']:.0f} s, val mIoU {dr.get('default_run_val_miou')}, "
+              f"every class > 0: {dr.get('every_class_nonzero')}; target (<= 900 s, mIoU >= 0.5, every "
+              f"class > 0): {dr['meets_target']}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
     return 0

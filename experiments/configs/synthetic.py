@@ -34,5 +34,5 @@ def get_config():
     c.loss.class_weight_power = 0.5
     c.checkpoint_every_steps = 50
     c.log_every_steps = 5
-    c.eval_every_epochs = 5
+    c.eval_every_epochs = 2             # 5 validations in the default run: a learning curve
     return c
