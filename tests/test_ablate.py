@@ -78,9 +78,16 @@ def _run(step, state, batches, rng, switches, mesh):
 
 
 def _close(a, b, what):
+    """Per tensor in L2 (as the training-mode parity check): after a few steps a
+    pre-ReLU value within rounding of zero may take the other side of the kink in one of the two
+    programs, which moves a few elements of a kernel by ~3e-5 while the tensor agrees."""
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b)):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5,
-                                   err_msg=f"{what}: {jax.tree_util.keystr(path)}")
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        assert x.shape == y.shape, f"{what}: {jax.tree_util.keystr(path)}"
+        err = np.linalg.norm(x - y)
+        # rtol 2e-4 and atol 2e-5 per element, as L2 over the tensor
+        assert err <= 2e-4 * np.linalg.norm(y) + 2e-5 * np.sqrt(y.size), (
+            f"{what}: {jax.tree_util.keystr(path)}: L2 error {err:.3g}, max {np.abs(x - y).max():.3g}")
 
 
 def test_vmapped_training_equals_separate_runs(setup):

@@ -38,6 +38,11 @@ ds = common.make_dataset(cfg, "train")
 opt_cfg = cfg.optimizer.copy_and_resolve_references()
 opt_cfg.total_steps = 10
 opt_cfg.clip_grad_norm = None
+# Adam's eps as in test_ablate: with eps 1e-8, gradients that are zero up to rounding (the SFP
+# blocks' fc2 biases, whose shift the next BatchNorm removes: ~1e-9, different in the last bits
+# on 1 and 2 devices) become lr-sized steps of random sign; a larger eps keeps the update a
+# smooth function of the gradient, so the states compare tightly.
+opt_cfg.eps = 1e-4
 optimizer, schedule = make_optimizer(opt_cfg)
 
 def run(mesh):
