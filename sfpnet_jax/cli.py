@@ -95,10 +95,13 @@ def parse_flags(flag_values, argv: Sequence[str], *, doc: str = "", prog: str = 
 def app_run(main: Callable[[list[str]], int | None]) -> None:
     """``absl.app.run`` for a command whose ``main(argv)`` parses its own flags (see module doc):
     user-input and flag errors print ``error: ...`` and exit with code 2, without a traceback."""
-    from absl import app, flags
+    from absl import app, flags, logging
 
     def flags_parser(argv: list[str]) -> list[str]:
         flags.FLAGS(argv[:1])  # absl's own flags keep their defaults; main parses the rest
+        # absl's default verbosity is INFO, which floods a run with orbax's and XLA's
+        # housekeeping lines; warnings and errors still show.
+        logging.set_verbosity(logging.WARNING)
         return argv
 
     app.run(lambda argv: run(lambda: main(argv[1:])), flags_parser=flags_parser)
