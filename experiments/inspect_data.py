@@ -20,7 +20,7 @@ import time
 import numpy as np
 from absl import flags
 
-from sfpnet_jax.cli import UsageError, parse_flags
+from sfpnet_jax.cli import parse_command
 from sfpnet_jax.data import DATASET_NAMES, count_voxels, get_dataset
 from sfpnet_jax.data.render import render_bev
 
@@ -45,12 +45,7 @@ def define_flags(fv: flags.FlagValues) -> None:
 
 
 def parse_args(argv=None) -> flags.FlagValues:
-    fv = flags.FlagValues()
-    define_flags(fv)
-    rest = parse_flags(fv, sys.argv[1:] if argv is None else argv, doc=__doc__)
-    if rest:
-        raise UsageError(f"unexpected arguments {rest}")
-    return fv
+    return parse_command(define_flags, argv, doc=__doc__)
 
 
 def _summary(v):

@@ -18,7 +18,7 @@ import time
 
 from absl import flags
 
-from sfpnet_jax.cli import UsageError, parse_flags
+from sfpnet_jax.cli import parse_command
 from sfpnet_jax.data.simulator import LIDARS, SCENES
 from sfpnet_jax.data.synthetic import META_NAME, write_synthetic
 
@@ -39,12 +39,7 @@ def define_flags(fv: flags.FlagValues) -> None:
 
 
 def parse_args(argv=None) -> flags.FlagValues:
-    fv = flags.FlagValues()
-    define_flags(fv)
-    rest = parse_flags(fv, sys.argv[1:] if argv is None else argv, doc=__doc__)
-    if rest:
-        raise UsageError(f"unexpected arguments {rest}")
-    return fv
+    return parse_command(define_flags, argv, doc=__doc__)
 
 
 def main(argv=None) -> int:

@@ -92,6 +92,19 @@ def parse_flags(flag_values, argv: Sequence[str], *, doc: str = "", prog: str = 
     return rest[1:]
 
 
+def parse_command(define: Callable, argv: Sequence[str] | None, *, doc: str = ""):
+    """Fresh ``FlagValues`` with ``define(flag_values)``'s flags, parsed from ``argv`` (default
+    ``sys.argv[1:]``); positional arguments are a :class:`UsageError`."""
+    from absl import flags
+
+    fv = flags.FlagValues()
+    define(fv)
+    rest = parse_flags(fv, sys.argv[1:] if argv is None else argv, doc=doc)
+    if rest:
+        raise UsageError(f"unexpected arguments {rest}")
+    return fv
+
+
 def app_run(main: Callable[[list[str]], int | None]) -> None:
     """``absl.app.run`` for a command whose ``main(argv)`` parses its own flags (see module doc):
     user-input and flag errors print ``error: ...`` and exit with code 2, without a traceback."""
