@@ -68,6 +68,29 @@ def test_subm_conv_matches_dense_forward_and_grads(spec, impl):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("spec,cin,cout,tile", [
+    (KernelSpec.cubic(3), 256, 256, 256),     # per-offset loops over 64-row sub-tiles
+    (KernelSpec.cubic(5), 128, 136, 64),      # per-offset loops over whole tiles
+], ids=["k3_c256_subtiles", "k5_c128_tiles"])
+def test_wide_subm_conv_matches_dense(spec, cin, cout, tile):
+    """The CPU lowering's per-kernel-offset loops (weights of >= 128 x 128) against the oracle."""
+    rng = np.random.default_rng(cin + spec.volume)
+    coords = random_voxels(rng, n=300, frames=2)
+    n = coords.shape[0]
+    rb = to_rulebook(tables.subm_rulebook(tables.neighbor_table(coords, spec), spec, tile=tile))
+    x = jnp.asarray(rng.standard_normal((n, cin)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((spec.volume, cin, cout)) / np.sqrt(cin * 4), jnp.float32)
+    r = jnp.asarray(rng.standard_normal((n, cout)), jnp.float32)
+    cj = jnp.asarray(coords)
+    sparse = lambda x, w: ops.subm_conv(x, w, rb, spec, impl="scan")
+    dense = lambda x, w: dense_subm(x, w, cj, spec, frames=2)
+    np.testing.assert_allclose(sparse(x, w), dense(x, w), rtol=1e-4, atol=1e-4)
+    gs = jax.grad(lambda x, w: (sparse(x, w) * r).sum(), argnums=(0, 1))(x, w)
+    gd = jax.grad(lambda x, w: (dense(x, w) * r).sum(), argnums=(0, 1))(x, w)
+    for a, b in zip(gs, gd):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-4)
+
+
 def dense_down(x, w, coords):
     """Oracle for the stride-2 kernel-2 conv: dense strided conv on the even grid."""
     c = x.shape[1]

@@ -130,9 +130,11 @@ def _sub_tile(tile: int, c: int, d: int) -> int:
     return sub
 
 
-def _real_subtiles(in_rows, out_rows, kernel, num_in, sub):
-    """Sub-tiles ``[T * tile / sub, sub]`` of the rulebook, the indices of the real ones first
-    (in rulebook order) and their number."""
+def _real_subtiles(in_rows, out_rows, kernel, num_in, sub, num_kernels):
+    """The rulebook cut into sub-tiles ``[T * tile / sub, sub]`` and the real ones grouped by
+    kernel offset: ``order`` lists the real sub-tiles in rulebook order (so the sub-tiles of
+    offset ``k`` are ``order[start[k]:start[k] + count[k]]``), ``active[:num_active]`` the
+    offsets that have any."""
     t, tile = in_rows.shape
     f = tile // sub
     in_s = in_rows.reshape(t * f, sub)
@@ -140,25 +142,74 @@ def _real_subtiles(in_rows, out_rows, kernel, num_in, sub):
     k_s = jnp.repeat(kernel, f, total_repeat_length=t * f)
     real = in_s[:, 0] < num_in
     (order,) = jnp.nonzero(real, size=t * f, fill_value=0)
-    return in_s, out_s, k_s, order.astype(jnp.int32), real.sum(dtype=jnp.int32)
+    count = jax.ops.segment_sum(real.astype(jnp.int32), k_s, num_kernels)
+    start = jnp.cumsum(count) - count
+    (active,) = jnp.nonzero(count > 0, size=num_kernels, fill_value=0)
+    groups = dict(order=order.astype(jnp.int32), start=start.astype(jnp.int32),
+                  count=count.astype(jnp.int32), active=active.astype(jnp.int32),
+                  num_active=(count > 0).sum(dtype=jnp.int32), kernel=k_s,
+                  num_real=real.sum(dtype=jnp.int32))
+    return in_s, out_s, groups
+
+
+# Loop per kernel offset when a weight slice is at least this many elements (128 x 128): there
+# slicing w[k] and adding into dW[k] on every sub-tile cost more than the matmuls' padding
+# (measured at C = 256: level-4 k7 forward + backward 473 -> 288 ms). Below it one flat loop
+# over the sub-tiles is as fast and compiles in less time (the default model: same step time,
+# the nested loops added ~12 s of compilation).
+_PER_OFFSET_MIN_WEIGHT = 128 * 128
+
+
+def _per_offset(w) -> bool:
+    return w.shape[1] * w.shape[2] >= _PER_OFFSET_MIN_WEIGHT
+
+
+def _for_each_offset(groups, outer_init, inner_body, outer_finish, carry):
+    """``for k in active offsets: c = outer_init(k, carry); for j in k's real sub-tiles:
+    c = inner_body(j, k_state, c); carry = outer_finish(k, c)`` as two nested fori_loops
+    (the outer trip count is the number of active offsets, the inner one their sub-tiles)."""
+    order, start, count, active = groups["order"], groups["start"], groups["count"], groups["active"]
+
+    def outer(a, carry):
+        k = active[a]
+        state, c = outer_init(k, carry)
+        c = lax.fori_loop(start[k], start[k] + count[k],
+                          lambda t, c: inner_body(order[t], state, c), c)
+        return outer_finish(k, state, c)
+
+    return lax.fori_loop(0, groups["num_active"], outer, carry)
 
 
 def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
-    """acc0 [num_out, D] + sum over tiles of scatter(gather(x, in) @ w[k], out)."""
+    """acc0 [num_out, D] + sum over tiles of scatter(gather(x, in) @ w[k], out).
+
+    Wide layers: one outer step per kernel offset that has pairs (``w[k]`` is sliced once
+    there), one inner step per real sub-tile of that offset. Narrow ones: one flat loop."""
     dt = acc0.dtype
     sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
-    in_s, out_s, k_s, order, n = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub)
+    in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub, w.shape[0])
     out_ext = _spare_slot(out_s, acc0.shape[0])  # ascending within a tile (sentinel last)
     buf0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
 
-    def body(t, carry):
+    def body(j, wk, carry):
         acc, buf = carry
-        j = order[t]
         buf = lax.dynamic_update_slice(buf, _gather_rows(x, in_s[j]), (0, 0))
-        y = jnp.dot(buf, w[k_s[j]], preferred_element_type=dt)
+        y = jnp.dot(buf, wk, preferred_element_type=dt)
         return _scatter_add_rows(acc, out_ext[j], y, sorted_rows=True), buf
 
-    acc, _ = lax.fori_loop(0, n, body, (acc0, buf0))
+    if _per_offset(w):
+        def init(k, carry):
+            return _materialize(lax.dynamic_index_in_dim(w, k, 0, keepdims=False)), carry
+
+        acc, _ = _for_each_offset(groups, init, body, lambda k, wk, c: c, (acc0, buf0))
+    else:
+        order, k_s = groups["order"], groups["kernel"]
+
+        def flat_body(t, carry):
+            j = order[t]
+            return body(j, w[k_s[j]], carry)
+
+        acc, _ = lax.fori_loop(0, groups["num_real"], flat_body, (acc0, buf0))
     return acc
 
 
@@ -168,31 +219,57 @@ def _materialize(a):
 
 
 def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
-    """Input and weight gradients of :func:`_scan_forward` in one sweep over the tiles."""
+    """Input and weight gradients of :func:`_scan_forward` in one sweep over the tiles. Per
+    kernel offset (wide layers), ``w[k].T`` is laid out once and ``dW[k]`` is summed in a
+    ``[C, D]`` carry and written once."""
     sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     g = g.astype(x.dtype)
-    in_s, out_s, k_s, order, n = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub)
+    in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub, w.shape[0])
     in_ext = _spare_slot(in_s, x.shape[0])
     dw0 = jnp.zeros(w.shape, w.dtype)
     bx0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
     bg0 = jnp.zeros((sub + 1, w.shape[-1]), x.dtype)
 
-    def body(t, carry):
-        dx, dw, bx, bg = carry
-        j = order[t]
-        k = k_s[j]
+    def body(j, wkt, dwk, carry):
+        """One sub-tile: its dx scattered into ``dx``, its dW[k] term returned."""
+        dx, bx, bg = carry
         bg = lax.dynamic_update_slice(bg, _gather_rows(g, out_s[j]), (0, 0))   # [S+1, D], last row 0
         bx = lax.dynamic_update_slice(bx, _gather_rows(x, in_s[j]), (0, 0))    # [S+1, C], last row 0
-        dxt = lax.dot_general(bg, w[k], (((1,), (1,)), ((), ())))              # g @ W[k].T  [S+1, C]
+        dxt = jnp.dot(bg, wkt)                                                   # g @ W[k].T  [S+1, C]
         dx = _scatter_add_rows(dx, in_ext[j], dxt.astype(dx.dtype))
         # x.T @ g [C, D]: a dot contracting over the rows of both operands runs at half the
         # speed of a row-major [C, R] @ [R, D] on XLA:CPU; the barrier keeps the transpose from
         # being folded back into the dot's dimension numbers (a physical 128 KB copy at C=128).
-        dwk = jnp.dot(_materialize(bx.T), bg)
-        dw = dw.at[k].add(dwk.astype(dw.dtype))
-        return dx, dw, bx, bg
+        dwk = dwk + jnp.dot(_materialize(bx.T), bg).astype(dwk.dtype)
+        return dwk, (dx, bx, bg)
 
-    dx, dw, _, _ = lax.fori_loop(0, n, body, (dx0, dw0, bx0, bg0))
+    if _per_offset(w):
+        def init(k, carry):
+            dx, dw, bx, bg = carry
+            wkt = _materialize(lax.dynamic_index_in_dim(w, k, 0, keepdims=False).T)   # [D, C]
+            return wkt, (jnp.zeros(w.shape[1:], w.dtype), (dx, bx, bg), dw)
+
+        def inner(j, wkt, carry):
+            dwk, c, dw = carry
+            dwk, c = body(j, wkt, dwk, c)
+            return dwk, c, dw
+
+        def finish(k, wkt, carry):
+            dwk, (dx, bx, bg), dw = carry
+            return dx, lax.dynamic_update_index_in_dim(dw, dwk, k, 0), bx, bg
+
+        dx, dw, _, _ = _for_each_offset(groups, init, inner, finish, (dx0, dw0, bx0, bg0))
+    else:
+        order, k_s = groups["order"], groups["kernel"]
+
+        def flat_body(t, carry):
+            dw, c = carry
+            j = order[t]
+            k = k_s[j]
+            dwk, c = body(j, w[k].T, dw[k], c)
+            return dw.at[k].set(dwk), c
+
+        dw, (dx, _, _) = lax.fori_loop(0, groups["num_real"], flat_body, (dw0, (dx0, bx0, bg0)))
     return dx, dw
 
 
