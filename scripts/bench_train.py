@@ -666,22 +666,31 @@ def default_run(workdir: str | None = None, plot: str | None = None) -> dict:
            "target_s": 900, "target_miou": 0.5}
     out["meets_target"] = bool(wall <= 900 and miou is not None and miou >= 0.5 and out["every_class_nonzero"])
     if plot:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
-        ax.plot([t / 60 for t, _ in loss], [v for _, v in loss], color="tab:blue", lw=1)
-        ax.set_xlabel("wall time (min, data generation and compilation included)")
-        ax.set_ylabel("train loss (focal)", color="tab:blue")
-        ax2 = ax.twinx()
-        ax2.plot([t / 60 for t, _, _ in val], [100 * v for _, _, v in val], "o-", color="tab:red")
-        ax2.set_ylabel("val mIoU (%)", color="tab:red")
-        ax2.axhline(50, color="tab:red", ls=":", lw=0.8)
-        ax.set_title(f"python -m experiments.train: {wall / 60:.1f} min, val mIoU {100 * (miou or 0):.1f}")
-        fig.tight_layout()
-        fig.savefig(plot, dpi=110)
+        plot_default_run(out, plot)
     return out
+
+
+def plot_default_run(out: dict, path: str) -> None:
+    """The learning curve of a :func:`default_run` result: train loss and val mIoU against
+    wall time (``--default-run-plot``; ``--plot-from JSON`` redraws it from a saved result)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    loss, val = out["loss_curve"], out["val_curve"]
+    wall, miou = out["default_run_wall_s"], out["default_run_val_miou"]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    ax.plot([t / 60 for t, _ in loss], [v for _, v in loss], color="tab:blue", lw=1)
+    ax.set_xlabel("wall time (min, data generation and compilation included)")
+    ax.set_ylabel("train loss (focal)", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot([t / 60 for t, _, _ in val], [100 * v for _, _, v in val], "o-", color="tab:red")
+    ax2.set_ylabel("val mIoU (%)", color="tab:red")
+    ax2.axhline(50, color="tab:red", ls=":", lw=0.8)
+    ax.set_title(f"python -m experiments.train: {wall / 60:.1f} min, val mIoU {100 * (miou or 0):.1f}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
@@ -694,6 +703,8 @@ def main(argv=None) -> int:
     ap.add_argument("--default-run", action="store_true", help="also run the default training end to end")
     ap.add_argument("--default-run-plot", default=None, help="learning-curve PNG of --default-run")
     ap.add_argument("--default-run-workdir", default=None, help="keep --default-run's workdir here")
+    ap.add_argument("--plot-from", default=None, metavar="JSON",
+                    help="only redraw --default-run-plot from the 'default_run' of a saved --json")
     ap.add_argument("--dtype", default="float32", help="compute dtype: float32 or bfloat16")
     ap.add_argument("--profile", action="store_true",
                     help="per-module time breakdown of the step (per level, forward/backward)")
@@ -706,6 +717,12 @@ def main(argv=None) -> int:
     ap.add_argument("--_official", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.plot_from:
+        if not args.default_run_plot:
+            ap.error("--plot-from needs --default-run-plot PNG")
+        plot_default_run(json.loads(pathlib.Path(args.plot_from).read_text())["default_run"],
+                         args.default_run_plot)
+        return 0
     if args._official:
         print("RESULT" + json.dumps(official_bench(args._official, args.steps, args.paper_voxel_size,
                                                    args.torch_threads)))

@@ -1,7 +1,7 @@
 """The embedded default: simulated spinning LiDAR street scenes and a small SFPNet that trains on
 a 2-core CPU in minutes (same architecture family: 5 levels, 3 focal levels, global pooling).
 
-Recipe tuned for a short run (240 steps; each choice measured on the simulator's val split):
+Recipe tuned for a short run (480 steps; each choice measured on the simulator's val split):
 * the authors' initialisation (PyTorch/spconv defaults; the model's own, not a config choice);
 * focal loss with inverse-square-root class-frequency weights (``loss.class_weight_power=0.5``):
   the scene is a long tail (road ~40% of the points, persons and signs ~0.1%); unweighted, the
@@ -9,9 +9,12 @@ Recipe tuned for a short run (240 steps; each choice measured on the simulator's
 * no drop-path (``drop_path_rate=0``): stochastic depth regularises long runs and only slows a
   240-step one;
 * lr 2e-3 (AdamW, poly decay), 0.2 m voxels (a 32-beam scan is sparse; 0.1 m doubles the step
-  time), batch 2, 10 epochs of 48 frames.
-Measured: val mIoU 27.9 (unweighted, drop-path 0.1) vs 37.7 (this recipe) after 120 steps, 57.0
-after 240 (see README, "The default command").
+  time), batch 2;
+* 20 epochs of 48 frames (480 steps): with 10 the poly schedule decays before the small classes
+  are learned (45.7 val mIoU, person and traffic-sign at 0); validation every 4 epochs.
+Measured: val mIoU 27.9 (unweighted, drop-path 0.1) vs 37.7 (this recipe) after 120 steps; the
+whole default run reaches 74.7 with every class > 0 in 12.1 min on a 2-core CPU (see README,
+"The default command", and ``scripts/bench_train.py --default-run``).
 """
 
 from experiments.configs import base
@@ -26,7 +29,7 @@ def get_config():
     c.voxel_size = 0.2
     c.model = base.model_config(m=16, layers=(16, 24, 32, 48, 48), block_reps=1, drop_path_rate=0.0)
     c.batch_size = 2
-    c.num_epochs = 10
+    c.num_epochs = 20
     # Coarser capacity ladder and one epoch read ahead: the run compiles its step ~once.
     c.capacity_growth = 1.5
     c.shape_warmup_batches = 24
@@ -34,5 +37,5 @@ def get_config():
     c.loss.class_weight_power = 0.5
     c.checkpoint_every_steps = 50
     c.log_every_steps = 5
-    c.eval_every_epochs = 2             # 5 validations in the default run: a learning curve
+    c.eval_every_epochs = 4             # 5 validations in the default run: a learning curve
     return c
