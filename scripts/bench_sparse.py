@@ -342,4 +342,4 @@ def main(argv=None):
 if __name__ == "__main__":
     from sfpnet_jax.cli import run
 
-    sys.exit(run(main))
+    sys.exit(run(lambda: (main(), 0)[1]))    # main() returns the result dict (for callers)
