@@ -119,6 +119,13 @@ def _spare_slot(rows, sentinel):
 #   real sub-tiles are listed once, on device, and the loop's trip count is their number
 #   (dynamic, so shapes stay static). Products of padding rows were exact zeros sent to dropped
 #   rows, so skipping them changes nothing.
+# * Tried and not kept (paper frame, 2 cores): two sub-tiles per loop step (two independent
+#   gather -> matmul chains, which XLA:CPU may run on two threads in a body of many ops): 1.02x
+#   the step time, level-3 k7 slower. Sub-tiles of 32 rows at 256 channels: 1.6-1.8x slower
+#   (a [32, 256] @ [256, 256] matmul is overhead-bound); of 128 rows: backward faster, forward
+#   slower, level 5 slower. The loops' matmuls stay on one thread: XLA:CPU's matmul library
+#   uses a second one only from about [256, 256] @ [256, 256] (94 GFLOP/s at 64 rows in a
+#   loop, 163 at 256 here).
 
 
 def _sub_tile(tile: int, c: int, d: int) -> int:
