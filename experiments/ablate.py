@@ -23,7 +23,9 @@ Defaults for ``--dataset=synthetic`` (``experiments/configs/ablate.py``; so that
 ~10 minutes): a small SFPNet (m=8, 3 U-Net levels of 8/12/16 channels, 1 block per level, 3
 focal levels) and ``num_train_steps=30``; any ``--config.*`` given overrides them, e.g. the
 synthetic config's own model: ``--config.model.m=16 --config.model.layers='(16,24,32,48,48)'
---config.model.unet_layers='(1,2,3,4,5)'`` (about 30-60 s per step for 12 entries there).
+--config.model.unet_layers='(1,2,3,4,5)'``. ``--config=experiments/configs/ablate.py:synthetic_long``
+is that model with the default run's recipe, 240 steps and 2 seeds (8 entries, ~9 s per step,
+37.5 min on a 2-core CPU); its table is in the README.
 """
 
 from __future__ import annotations

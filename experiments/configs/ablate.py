@@ -11,7 +11,7 @@ shows the machinery; the variants do not separate in 30 steps.
     --config=experiments/configs/ablate.py:synthetic_long
 
 runs longer: the default training run's model and recipe (m=16, 5 U-Net levels, class-weighted
-focal loss) for 10 epochs (240 steps) with 2 seeds, 8 entries in one program (~35 min on a 2-core
+focal loss) for 10 epochs (240 steps) with 2 seeds, 8 entries in one program (37.5 min on a 2-core
 CPU; the README's "Ablations" section has its table).
 """
 
