@@ -218,7 +218,8 @@ def bench_spconv(sp, coords, feats, w_ours, k, g, repeats, threads):
 # --------------------------------------------------------------------------------------------
 
 
-def main(argv=None):
+def bench(argv=None) -> dict:
+    """Run the benchmark (command-line arguments ``argv``); returns the result written by ``--json``."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", default=None)
     ap.add_argument("--channels", default="32,64,128")
@@ -339,7 +340,11 @@ def main(argv=None):
     return result
 
 
+def main(argv=None) -> None:
+    bench(argv)
+
+
 if __name__ == "__main__":
     from sfpnet_jax.cli import run
 
-    sys.exit(run(lambda: (main(), 0)[1]))    # main() returns the result dict (for callers)
+    sys.exit(run(main))
