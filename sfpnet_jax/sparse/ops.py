@@ -172,9 +172,9 @@ def _per_offset(w) -> bool:
 
 
 def _for_each_offset(groups, outer_init, inner_body, outer_finish, carry):
-    """``for k in active offsets: c = outer_init(k, carry); for j in k's real sub-tiles:
-    c = inner_body(j, k_state, c); carry = outer_finish(k, c)`` as two nested fori_loops
-    (the outer trip count is the number of active offsets, the inner one their sub-tiles)."""
+    """``for k in active offsets: state, c = outer_init(k, carry); for j in k's real
+    sub-tiles: c = inner_body(j, state, c); carry = outer_finish(k, state, c)`` as two nested
+    fori_loops (trip counts: the active offsets, then each one's real sub-tiles)."""
     order, start, count, active = groups["order"], groups["start"], groups["count"], groups["active"]
 
     def outer(a, carry):
