@@ -91,6 +91,38 @@ def test_wide_subm_conv_matches_dense(spec, cin, cout, tile):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-4)
 
 
+@pytest.mark.parametrize("spec,cin,cout,tile,min_macs", [
+    (KernelSpec.cubic(3), 256, 256, 64, None),          # chunks of 256 rows (4 sub-tiles of 64)
+    (KernelSpec.cubic(5), 128, 128, 32, 1 << 20),       # chunks of 2 tiles of 32, plus tiles
+    (KernelSpec.cubic(3), 128, 136, 64, 1 << 21),       # chunks of 2 tiles of 64, plus tiles
+], ids=["k3_c256_chunks", "k5_c128_chunks", "k3_c128x136_chunks"])
+def test_chunked_offsets_match_dense(spec, cin, cout, tile, min_macs, monkeypatch):
+    """Dense voxels (every cell of the grid occupied), so each kernel offset has hundreds of
+    pairs: the per-offset loops run their bulk in chunks and the rest in sub-tiles."""
+    if min_macs is not None:
+        monkeypatch.setattr(ops, "_CHUNK_MIN_MACS", min_macs)
+    sub = ops._sub_tile(tile, cin, cout)
+    assert ops._chunk_rows(sub, cin, cout) > sub
+    rng = np.random.default_rng(cin + spec.volume)
+    coords = random_voxels(rng, n=GRID ** 3)
+    n = coords.shape[0]
+    host = tables.subm_rulebook(tables.neighbor_table(coords, spec), spec, tile=tile)
+    counts = np.bincount(host.kernel[host.in_rows[:, 0] < n], minlength=spec.volume) * tile
+    assert counts.max() >= 2 * ops._chunk_rows(sub, cin, cout)      # chunks do run
+    rb = to_rulebook(host)
+    x = jnp.asarray(rng.standard_normal((n, cin)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((spec.volume, cin, cout)) / np.sqrt(cin * 4), jnp.float32)
+    r = jnp.asarray(rng.standard_normal((n, cout)), jnp.float32)
+    cj = jnp.asarray(coords)
+    sparse = lambda x, w: ops.subm_conv(x, w, rb, spec, impl="scan")
+    dense = lambda x, w: dense_subm(x, w, cj, spec)
+    np.testing.assert_allclose(sparse(x, w), dense(x, w), rtol=1e-4, atol=1e-4)
+    gs = jax.grad(lambda x, w: (sparse(x, w) * r).sum(), argnums=(0, 1))(x, w)
+    gd = jax.grad(lambda x, w: (dense(x, w) * r).sum(), argnums=(0, 1))(x, w)
+    for a, b in zip(gs, gd):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=3e-4)
+
+
 def dense_down(x, w, coords):
     """Oracle for the stride-2 kernel-2 conv: dense strided conv on the even grid."""
     c = x.shape[1]

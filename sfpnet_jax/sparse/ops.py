@@ -179,50 +179,99 @@ def _per_offset(w) -> bool:
     return w.shape[1] * w.shape[2] >= _PER_OFFSET_MIN_WEIGHT
 
 
-def _for_each_offset(groups, outer_init, inner_body, outer_finish, carry):
-    """``for k in active offsets: state, c = outer_init(k, carry); for j in k's real
-    sub-tiles: c = inner_body(j, state, c); carry = outer_finish(k, state, c)`` as two nested
-    fori_loops (trip counts: the active offsets, then each one's real sub-tiles)."""
+# Per kernel offset (wide layers), the bulk of its pairs runs in chunks of ``_chunk_rows`` rows
+# and only the rest in sub-tiles: XLA:CPU's matmul library spreads a loop's matmul over the
+# cores only from about 2**24 multiply-adds (measured in a gather -> matmul -> scatter loop on
+# 2 cores: C = 256 rows of 64 / 128 / 256 / 512: 73 / 144 / 146 / 111 GFLOP/s; C = 128 rows of
+# 256 / 1024: 67 / 112 GFLOP/s), while sub-tiles keep the padding of each offset's last pairs
+# small. A chunk is consecutive real sub-tiles of one offset (an offset's pairs are consecutive
+# rulebook rows, real ones first), so it is read with one slice of the flat row lists.
+_CHUNK_MIN_MACS = 1 << 24
+
+
+def _chunk_rows(sub: int, c: int, d: int, total: int | None = None) -> int:
+    """Rows per chunk: ``sub`` doubled until a chunk's matmul has ``_CHUNK_MIN_MACS``, and at
+    most the ``total`` rows of the rulebook (``sub`` itself: no chunks)."""
+    rows = sub
+    while rows * c * d < _CHUNK_MIN_MACS and (total is None or 2 * rows <= total):
+        rows *= 2
+    return rows
+
+
+def _for_each_offset(groups, outer_init, inner_body, outer_finish, carry, chunk_body=None,
+                     chunk_subtiles: int = 1):
+    """``for k in active offsets: state, c = outer_init(k, carry); for each chunk of
+    chunk_subtiles of k's real sub-tiles: c = chunk_body(first sub-tile, state, c); for j in
+    the rest: c = inner_body(j, state, c); carry = outer_finish(k, state, c)`` as nested
+    fori_loops (trip counts: the active offsets, then each one's chunks and sub-tiles)."""
     order, start, count, active = groups["order"], groups["start"], groups["count"], groups["active"]
 
     def outer(a, carry):
         k = active[a]
         state, c = outer_init(k, carry)
-        c = lax.fori_loop(start[k], start[k] + count[k],
-                          lambda t, c: inner_body(order[t], state, c), c)
+        lo, hi = start[k], start[k] + count[k]
+        if chunk_body is not None and chunk_subtiles > 1:
+            first = order[lo]                         # k's real sub-tiles are first .. first + count - 1
+            num_chunks = count[k] // chunk_subtiles
+            c = lax.fori_loop(0, num_chunks,
+                              lambda i, c: chunk_body(first + i * chunk_subtiles, state, c), c)
+            lo = lo + num_chunks * chunk_subtiles
+        c = lax.fori_loop(lo, hi, lambda t, c: inner_body(order[t], state, c), c)
         return outer_finish(k, state, c)
 
     return lax.fori_loop(0, groups["num_active"], outer, carry)
+
+
+def _chunk(flat, j, sub, rows):
+    """Rows ``[j * sub, j * sub + rows)`` of a flat row list."""
+    return lax.dynamic_slice_in_dim(flat, j * sub, rows)
 
 
 def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
     """acc0 [num_out, D] + sum over tiles of scatter(gather(x, in) @ w[k], out).
 
     Wide layers: one outer step per kernel offset that has pairs (``w[k]`` is sliced once
-    there), one inner step per real sub-tile of that offset. Narrow ones: one flat loop."""
+    there), then its pairs in chunks and sub-tiles. Narrow ones: one flat loop over sub-tiles."""
     dt = acc0.dtype
+    num_out = acc0.shape[0]
     sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub, w.shape[0])
-    out_ext = _spare_slot(out_s, acc0.shape[0])  # ascending within a tile (sentinel last)
+    out_ext = _spare_slot(out_s, num_out)  # ascending within a tile (sentinel last)
     buf0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
 
-    def body(j, wk, carry):
-        acc, buf = carry
-        buf = lax.dynamic_update_slice(buf, _gather_rows(x, in_s[j]), (0, 0))
+    def step(rows_in, rows_out_ext, wk, acc, buf):
+        buf = lax.dynamic_update_slice(buf, _gather_rows(x, rows_in), (0, 0))
         y = jnp.dot(buf, wk, preferred_element_type=dt)
-        return _scatter_add_rows(acc, out_ext[j], y, sorted_rows=True), buf
+        return _scatter_add_rows(acc, rows_out_ext, y, sorted_rows=True), buf
 
     if _per_offset(w):
+        rows = _chunk_rows(sub, w.shape[1], w.shape[2], in_s.size)
+        m = rows // sub
+        in_flat, out_flat = in_s.reshape(-1), out_s.reshape(-1)
+        big0 = jnp.zeros((rows + 1, x.shape[1]), x.dtype)
+
         def init(k, carry):
             return _materialize(lax.dynamic_index_in_dim(w, k, 0, keepdims=False)), carry
 
-        acc, _ = _for_each_offset(groups, init, body, lambda k, wk, c: c, (acc0, buf0))
+        def body(j, wk, carry):
+            acc, buf, big = carry
+            acc, buf = step(in_s[j], out_ext[j], wk, acc, buf)
+            return acc, buf, big
+
+        def chunk_body(j, wk, carry):
+            acc, buf, big = carry
+            rows_out = jnp.concatenate([_chunk(out_flat, j, sub, rows), jnp.full((1,), num_out, jnp.int32)])
+            acc, big = step(_chunk(in_flat, j, sub, rows), rows_out, wk, acc, big)
+            return acc, buf, big
+
+        acc, _, _ = _for_each_offset(groups, init, body, lambda k, wk, c: c, (acc0, buf0, big0),
+                                     chunk_body, m)
     else:
         order, k_s = groups["order"], groups["kernel"]
 
         def flat_body(t, carry):
             j = order[t]
-            return body(j, w[k_s[j]], carry)
+            return step(in_s[j], out_ext[j], w[k_s[j]], *carry)
 
         acc, _ = lax.fori_loop(0, groups["num_real"], flat_body, (acc0, buf0))
     return acc
@@ -239,52 +288,64 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
     ``[C, D]`` carry and written once."""
     sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     g = g.astype(x.dtype)
-    in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub, w.shape[0])
-    in_ext = _spare_slot(in_s, x.shape[0])
+    num_in = x.shape[0]
+    in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, num_in, sub, w.shape[0])
+    in_ext = _spare_slot(in_s, num_in)
     dw0 = jnp.zeros(w.shape, w.dtype)
-    bx0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
-    bg0 = jnp.zeros((sub + 1, w.shape[-1]), x.dtype)
 
-    def body(j, wkt, dwk, carry):
-        """One sub-tile: its dx scattered into ``dx``, its dW[k] term returned."""
-        dx, bx, bg = carry
-        bg = lax.dynamic_update_slice(bg, _gather_rows(g, out_s[j]), (0, 0))   # [S+1, D], last row 0
-        bx = lax.dynamic_update_slice(bx, _gather_rows(x, in_s[j]), (0, 0))    # [S+1, C], last row 0
-        dxt = jnp.dot(bg, wkt)                                                   # g @ W[k].T  [S+1, C]
-        dx = _scatter_add_rows(dx, in_ext[j], dxt.astype(dx.dtype))
+    def buffers(rows):
+        return jnp.zeros((rows + 1, x.shape[1]), x.dtype), jnp.zeros((rows + 1, w.shape[-1]), x.dtype)
+
+    def step(rows_in_ext, rows_out, wkt, dwk, dx, bx, bg):
+        """One sub-tile or chunk: its dx scattered into ``dx``, its dW[k] term added to ``dwk``."""
+        bg = lax.dynamic_update_slice(bg, _gather_rows(g, rows_out), (0, 0))          # [S+1, D], last row 0
+        bx = lax.dynamic_update_slice(bx, _gather_rows(x, rows_in_ext[:-1]), (0, 0))  # [S+1, C], last row 0
+        dxt = jnp.dot(bg, wkt)                                                          # g @ W[k].T  [S+1, C]
+        dx = _scatter_add_rows(dx, rows_in_ext, dxt.astype(dx.dtype))
         # x.T @ g [C, D]: a dot contracting over the rows of both operands runs at half the
         # speed of a row-major [C, R] @ [R, D] on XLA:CPU; the barrier keeps the transpose from
         # being folded back into the dot's dimension numbers (a physical 128 KB copy at C=128).
         dwk = dwk + jnp.dot(_materialize(bx.T), bg).astype(dwk.dtype)
-        return dwk, (dx, bx, bg)
+        return dwk, dx, bx, bg
 
     if _per_offset(w):
+        rows = _chunk_rows(sub, w.shape[1], w.shape[2], in_s.size)
+        m = rows // sub
+        in_flat, out_flat = in_s.reshape(-1), out_s.reshape(-1)
+
         def init(k, carry):
-            dx, dw, bx, bg = carry
+            dx, dw, bufs = carry
             wkt = _materialize(lax.dynamic_index_in_dim(w, k, 0, keepdims=False).T)   # [D, C]
-            return wkt, (jnp.zeros(w.shape[1:], w.dtype), (dx, bx, bg), dw)
+            return wkt, (jnp.zeros(w.shape[1:], w.dtype), dx, bufs, dw)
 
         def inner(j, wkt, carry):
-            dwk, c, dw = carry
-            dwk, c = body(j, wkt, dwk, c)
-            return dwk, c, dw
+            dwk, dx, (bx, bg, bxc, bgc), dw = carry
+            dwk, dx, bx, bg = step(in_ext[j], out_s[j], wkt, dwk, dx, bx, bg)
+            return dwk, dx, (bx, bg, bxc, bgc), dw
+
+        def chunk_body(j, wkt, carry):
+            dwk, dx, (bx, bg, bxc, bgc), dw = carry
+            rows_in = jnp.concatenate([_chunk(in_flat, j, sub, rows), jnp.full((1,), num_in, jnp.int32)])
+            dwk, dx, bxc, bgc = step(rows_in, _chunk(out_flat, j, sub, rows), wkt, dwk, dx, bxc, bgc)
+            return dwk, dx, (bx, bg, bxc, bgc), dw
 
         def finish(k, wkt, carry):
-            dwk, (dx, bx, bg), dw = carry
-            return dx, lax.dynamic_update_index_in_dim(dw, dwk, k, 0), bx, bg
+            dwk, dx, bufs, dw = carry
+            return dx, lax.dynamic_update_index_in_dim(dw, dwk, k, 0), bufs
 
-        dx, dw, _, _ = _for_each_offset(groups, init, inner, finish, (dx0, dw0, bx0, bg0))
+        dx, dw, _ = _for_each_offset(groups, init, inner, finish,
+                                     (dx0, dw0, buffers(sub) + buffers(rows)), chunk_body, m)
     else:
         order, k_s = groups["order"], groups["kernel"]
 
         def flat_body(t, carry):
-            dw, c = carry
+            dw, dx, bx, bg = carry
             j = order[t]
             k = k_s[j]
-            dwk, c = body(j, w[k].T, dw[k], c)
-            return dw.at[k].set(dwk), c
+            dwk, dx, bx, bg = step(in_ext[j], out_s[j], w[k].T, dw[k], dx, bx, bg)
+            return dw.at[k].set(dwk), dx, bx, bg
 
-        dw, (dx, _, _) = lax.fori_loop(0, groups["num_real"], flat_body, (dw0, (dx0, bx0, bg0)))
+        dw, dx, _, _ = lax.fori_loop(0, groups["num_real"], flat_body, (dw0, dx0) + buffers(sub))
     return dx, dw
 
 
