@@ -134,6 +134,11 @@ def _spare_slot(rows, sentinel):
 #   loops, because the wide rows make every gather and scatter miss cache four times as often.
 #   Stacked runs get their speed from splitting the variants over devices instead
 #   (``sfpnet_jax.train.parallel``).
+# * Tried and not kept: one model's convs split by channels over two CPU devices (forward: half
+#   the output channels per device, backward: half the input channels, all-gathered; exact).
+#   One conv alone: k7 forward + backward 0.58-0.73x at C = 32-128 but 1.42x at C = 256; the
+#   whole step slower (paper 5.50 s vs 4.86 s, default 0.44 vs 0.37 s), since everything
+#   outside the convs then runs on both devices and already uses both cores in one program.
 
 
 def _sub_tile(tile: int, c: int, d: int) -> int:
