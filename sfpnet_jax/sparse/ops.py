@@ -227,9 +227,11 @@ def _for_each_offset(groups, outer_init, inner_body, outer_finish, carry, chunk_
     return lax.fori_loop(0, groups["num_active"], outer, carry)
 
 
-def _chunk(flat, j, sub, rows):
-    """Rows ``[j * sub, j * sub + rows)`` of a flat row list."""
-    return lax.dynamic_slice_in_dim(flat, j * sub, rows)
+def _chunk(flat, j, sub, rows, spare=None):
+    """Rows ``[j * sub, j * sub + rows)`` of a flat row list, plus the (dropped) ``spare`` row
+    of the staging buffer when given (as :func:`_spare_slot` does for sub-tiles)."""
+    out = lax.dynamic_slice_in_dim(flat, j * sub, rows)
+    return out if spare is None else jnp.concatenate([out, jnp.full((1,), spare, out.dtype)])
 
 
 def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
@@ -265,8 +267,8 @@ def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
 
         def chunk_body(j, wk, carry):
             acc, buf, big = carry
-            rows_out = jnp.concatenate([_chunk(out_flat, j, sub, rows), jnp.full((1,), num_out, jnp.int32)])
-            acc, big = step(_chunk(in_flat, j, sub, rows), rows_out, wk, acc, big)
+            acc, big = step(_chunk(in_flat, j, sub, rows), _chunk(out_flat, j, sub, rows, num_out),
+                            wk, acc, big)
             return acc, buf, big
 
         acc, _, _ = _for_each_offset(groups, init, body, lambda k, wk, c: c, (acc0, buf0, big0),
@@ -330,8 +332,8 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
 
         def chunk_body(j, wkt, carry):
             dwk, dx, (bx, bg, bxc, bgc), dw = carry
-            rows_in = jnp.concatenate([_chunk(in_flat, j, sub, rows), jnp.full((1,), num_in, jnp.int32)])
-            dwk, dx, bxc, bgc = step(rows_in, _chunk(out_flat, j, sub, rows), wkt, dwk, dx, bxc, bgc)
+            dwk, dx, bxc, bgc = step(_chunk(in_flat, j, sub, rows, num_in), _chunk(out_flat, j, sub, rows),
+                                     wkt, dwk, dx, bxc, bgc)
             return dwk, dx, (bx, bg, bxc, bgc), dw
 
         def finish(k, wkt, carry):
