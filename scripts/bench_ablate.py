@@ -186,6 +186,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import run, use_huge_pages
 
+    use_huge_pages()
     sys.exit(run(main))

@@ -146,6 +146,7 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
         "useful_gflop": flops["total"] / 1e9, "useful_gflop_parts": {k: v / 1e9 for k, v in flops.items()},
         "dense_matmul_gflops": dense / 1e9, "mfu": flops["total"] / med / dense,
         "tile_utilization": tile_utilization(host0),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
     }
     if profile:
         out["in_situ"] = in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, med)
@@ -604,6 +605,7 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
             "params": sum(p.numel() for p in net.parameters()), "first_step_s": first,
             "step_s_median": float(np.median(times)), "step_s_all": times, "loss": loss,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
             "loss_fn": "cross-entropy (theirs trains with their own loss; the loss is negligible in time)"}
 
 
@@ -743,7 +745,8 @@ def main(argv=None) -> int:
             results.append({"config": which, "error": res.stderr[-500:]})
             continue
         results.append(json.loads(res.stdout.split("RESULT")[-1]))
-    print(f"compute dtype: {args.dtype}")
+    print(f"compute dtype: {args.dtype}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES')} (both networks; "
+          "sfpnet_jax.cli.use_huge_pages, SFPNET_HUGE_PAGES=0 to run without)")
     print(f"{'config':8s} {'params':>12s} {'voxels':>8s} {'step s':>8s} {'frames/s':>9s} {'compile s':>10s} "
           f"{'peak MB':>9s} {'host s/frame':>12s} {'GFLOP':>7s} {'MFU':>6s}")
     for r in results:
@@ -799,6 +802,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sfpnet_jax.cli import run
+    from sfpnet_jax.cli import run, use_huge_pages
 
+    use_huge_pages()
     sys.exit(run(main))

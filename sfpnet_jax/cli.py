@@ -20,16 +20,79 @@ where a layout is at fault, ``VoxelizationError``, ``CheckpointMismatch``, ``Cap
 and argument errors raised as ``SystemExit("error: ...")`` are printed to stderr as
 ``error: <message>`` and the command exits with :data:`USAGE_EXIT_CODE` (2), without a
 traceback. Every other exception propagates unchanged, traceback included: it is a bug.
+
+Programs (:func:`app_run`, and the benchmarks, which call :func:`use_huge_pages` first) restart
+themselves once with glibc's malloc asking for transparent huge pages for its large blocks: see
+:func:`use_huge_pages`.
 """
 
 from __future__ import annotations
 
+import os
+import platform
 import sys
-from typing import Callable, Sequence, TextIO
+from typing import Callable, Mapping, MutableMapping, Sequence, TextIO
 
 from sfpnet_jax.errors import UserInputError
 
 USAGE_EXIT_CODE = 2
+
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
+HUGE_PAGES_OPT_OUT = "SFPNET_HUGE_PAGES"
+
+
+def huge_pages_environment(environ: Mapping[str, str], libc: tuple[str, str] | None = None,
+                           thp_mode: str | None = None) -> dict[str, str] | None:
+    """The environment to restart with for huge pages, or ``None`` when there is nothing to do.
+
+    XLA:CPU allocates a step's temporaries afresh on every call, and glibc serves blocks above
+    32 MB with a new ``mmap``: every step then faults in (and the kernel zeroes) gigabytes of 4 KB
+    pages, ~570k faults and 0.75 s of the paper-configuration step on a 2-core CPU. With
+    ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` (glibc >= 2.35) malloc advises transparent huge
+    pages for those blocks, so a step faults ~1.6k 2 MB pages instead; results are unchanged.
+    Nothing to do off Linux/glibc, below glibc 2.35, when transparent huge pages are off, when
+    the tunable is set already, or when ``SFPNET_HUGE_PAGES=0``."""
+    if environ.get(HUGE_PAGES_OPT_OUT, "1") == "0" or not sys.platform.startswith("linux"):
+        return None
+    name, version = platform.libc_ver() if libc is None else libc
+    try:
+        too_old = tuple(int(v) for v in version.split(".")[:2]) < (2, 35)
+    except ValueError:
+        too_old = True
+    if name != "glibc" or too_old:
+        return None
+    if thp_mode is None:
+        try:
+            with open("/sys/kernel/mm/transparent_hugepage/enabled") as f:
+                thp_mode = f.read()
+        except OSError:
+            return None
+    if "[never]" in thp_mode:
+        return None
+    tunables = environ.get("GLIBC_TUNABLES", "")
+    if "glibc.malloc.hugetlb" in tunables:
+        return None
+    env = dict(environ)
+    env["GLIBC_TUNABLES"] = f"{tunables}:{HUGE_PAGES_TUNABLE}" if tunables else HUGE_PAGES_TUNABLE
+    return env
+
+
+def use_huge_pages(environ: MutableMapping[str, str] | None = None) -> None:
+    """Restart this program with :func:`huge_pages_environment`'s environment when it gives one
+    (``os.execve`` of the same interpreter and arguments, before any work is done; the tunable
+    is read only at process start). Call it first thing in a program's ``__main__``; child
+    processes inherit the environment. If the restart fails the program goes on as it is."""
+    environ = os.environ if environ is None else environ
+    env = huge_pages_environment(environ)
+    if env is None:
+        return
+    argv = [sys.executable] + list(getattr(sys, "orig_argv", [sys.executable] + sys.argv)[1:])
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.execve(sys.executable, argv, env)
+    except OSError:
+        return
 
 
 class UsageError(UserInputError):
@@ -108,6 +171,7 @@ def parse_command(define: Callable, argv: Sequence[str] | None, *, doc: str = ""
 def app_run(main: Callable[[list[str]], int | None]) -> None:
     """``absl.app.run`` for a command whose ``main(argv)`` parses its own flags (see module doc):
     user-input and flag errors print ``error: ...`` and exit with code 2, without a traceback."""
+    use_huge_pages()
     from absl import app, flags, logging
 
     def flags_parser(argv: list[str]) -> list[str]:

@@ -6,6 +6,8 @@ import pathlib
 import jax
 import pytest
 
+from sfpnet_jax.cli import huge_pages_environment
+
 jax.config.update("jax_default_matmul_precision", "highest")
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -15,6 +17,12 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 jax.config.update("jax_compilation_cache_dir", os.environ.get(
     "SFPNET_JAX_TEST_XLA_CACHE", str(REPO / ".pytest_cache" / "xla")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+# Commands started by tests find the huge-pages tunable already set (as a command sets it for
+# itself, sfpnet_jax.cli.use_huge_pages), so they do not restart to set it.
+_huge_pages = huge_pages_environment(os.environ)
+if _huge_pages is not None:
+    os.environ["GLIBC_TUNABLES"] = _huge_pages["GLIBC_TUNABLES"]
 
 
 def reference_dir() -> pathlib.Path:

@@ -149,3 +149,45 @@ def test_config_flag_and_dataset_shorthand_agree():
     assert config.optimizer.lr == 4e-4 and config.dataset == "pandaset" and config.data_root == "/x"
     _, default = train.parse_args([])
     assert default.to_dict() == common.load_config("synthetic").to_dict()
+
+
+def test_huge_pages_environment():
+    from sfpnet_jax.cli import huge_pages_environment as env_for
+
+    glibc, thp = ("glibc", "2.36"), "always [madvise] never\n"
+    env = env_for({"PATH": "/bin"}, glibc, thp)
+    if not sys.platform.startswith("linux"):
+        assert env is None
+        return
+    assert env == {"PATH": "/bin", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
+    # appended to tunables already set; nothing to do once it is there
+    assert env_for({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, glibc, thp)["GLIBC_TUNABLES"] == \
+        "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
+    assert env_for({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, glibc, thp) is None
+    assert env_for({"SFPNET_HUGE_PAGES": "0"}, glibc, thp) is None
+    assert env_for({}, ("glibc", "2.31"), thp) is None            # tunable unknown before 2.35
+    assert env_for({}, ("", ""), thp) is None                     # musl and other libcs
+    assert env_for({}, glibc, "always madvise [never]\n") is None  # transparent huge pages off
+
+
+def test_program_restarts_once_with_huge_pages(tmp_path):
+    """A program calling use_huge_pages() runs again with the tunable set, its arguments intact,
+    and only once (the restarted program finds the tunable and goes on)."""
+    from sfpnet_jax.cli import huge_pages_environment
+
+    prog = tmp_path / "prog.py"
+    prog.write_text("import os, sys\nprint('start', flush=True)\n"
+                    "from sfpnet_jax.cli import use_huge_pages\nuse_huge_pages()\n"
+                    "print(os.environ.get('GLIBC_TUNABLES'), sys.argv[1:])\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "SFPNET_HUGE_PAGES")}
+    env["PYTHONPATH"] = str(REPO)
+    out = subprocess.run([sys.executable, str(prog), "--a=1", "b"], env=env, capture_output=True,
+                         text=True, check=True).stdout.splitlines()
+    if huge_pages_environment(env) is None:
+        assert out == ["start", "None ['--a=1', 'b']"]
+    else:
+        assert out == ["start", "start", "glibc.malloc.hugetlb=1 ['--a=1', 'b']"]
+    env["SFPNET_HUGE_PAGES"] = "0"
+    out = subprocess.run([sys.executable, str(prog)], env=env, capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    assert out == ["start", "None []"]
