@@ -397,8 +397,11 @@ def profile_layers(layers, host, model_cfg, repeats: int = 3) -> list[dict]:
             fwd = jax.jit(fn)
 
             def fwd_bwd(*a, fn=fn):
+                # y is returned too: a layer whose backward does not need its output (a conv
+                # without an activation) would otherwise lose its forward to dead-code
+                # elimination, and "backward" would come out as backward minus forward.
                 y, vjp = jax.vjp(fn, *a)
-                return vjp(jnp.ones_like(y))
+                return y, vjp(jnp.ones_like(y))
 
             t_f = _time(fwd, *args, repeats=repeats)
             t_fb = _time(jax.jit(fwd_bwd), *args, repeats=repeats)

@@ -71,7 +71,8 @@ def make_loss_and_grads(model: SFPNet, loss_cfg: Any, ignore_label: int
             return num / den_all, aux
 
         (loss_local, (_, n, logits, new_stats)), grads = jax.value_and_grad(global_loss, has_aux=True)(state.params)
-        grads = jax.lax.psum(grads, AXIS)
+        # (one device: nothing to sum, and an all-reduce of every gradient would copy them)
+        grads = jax.lax.psum(grads, AXIS) if jax.lax.axis_size(AXIS) > 1 else grads
         loss = jax.lax.psum(loss_local, AXIS)
         return LossAndGrads(loss=loss, grads=grads, logits=logits, batch_stats=new_stats,
                             counted=jax.lax.psum(n, AXIS))
@@ -111,14 +112,26 @@ def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, sche
     def device_step(state: TrainState, batch, rng, switches):
         out = loss_and_grads(state, batch, rng, switches)
         loss, grads, logits = out.loss, out.grads, out.logits
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
         grad_norm = optax.tree.norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
-        new_state = TrainState(step=state.step + 1, params=keep(params, state.params),
-                               batch_stats=keep(out.batch_stats, state.batch_stats),
-                               opt_state=keep(opt_state, state.opt_state))
+
+        def update(operands):
+            state, grads, batch_stats = operands
+            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+            return optax.apply_updates(state.params, updates), batch_stats, opt_state
+
+        def keep(operands):
+            state, _, _ = operands
+            return state.params, state.batch_stats, state.opt_state
+
+        # A conditional, not a select of new and old values: only the taken branch runs, so a
+        # finite step does not read and write every parameter and moment once more (a select
+        # over the 107.5 M parameters and both moments took ~0.2 s of the paper step on CPU).
+        # Under vmap (stacked variants) JAX turns it into that select, per variant.
+        params, batch_stats, opt_state = jax.lax.cond(finite, update, keep,
+                                                      (state, grads, out.batch_stats))
+        new_state = TrainState(step=state.step + 1, params=params, batch_stats=batch_stats,
+                               opt_state=opt_state)
         pred = jnp.argmax(logits, -1)
         hit = ((pred == batch.labels) & batch.valid & (batch.labels != ignore_label)).sum()
         counted = out.counted
