@@ -150,7 +150,7 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     }
     if profile:
         out["in_situ"] = in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, med)
-        out["trace"] = trace_categories(lambda: step(state, dev, key, sw)[1])
+        out["trace"] = trace_categories(lambda s: step(s, dev, key, sw)[1], state)
     del state
     if profile:
         timed = profile_layers(layers, host0, model_cfg)
@@ -167,7 +167,6 @@ def in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, ste
     """The step's own program cut in three, on the loop's state and batch: the forward pass
     alone, forward + backward (loss and gradients, no update), and the whole step."""
     import jax
-    import numpy as np
     from jax.sharding import PartitionSpec as P
 
     from sfpnet_jax.train.step import make_grad_step
@@ -351,7 +350,6 @@ def profile_layers(layers, host, model_cfg, repeats: int = 3) -> list[dict]:
     from sfpnet_jax.sparse.nn import masked_moments
 
     dev_levels = [jax.tree_util.tree_map(jnp.asarray, lv) for lv in host.levels]
-    specs = [{s.name: s for s in level} for level in model_cfg.kernels_per_level()]
     rng = np.random.default_rng(0)
     cache: dict = {}
 
@@ -458,8 +456,8 @@ def profile_table(timed, opt_s: float, step_s: float, dense_flops: float) -> dic
 
 
 def print_profile(prof: dict, flops: dict, dense_flops: float, step_s: float) -> None:
-    print(f"\nper-module profile (each layer jitted alone on the real shapes; ms per step, "
-          f"summed over the layers of a group; backward = fwd+bwd - fwd)")
+    print("\nper-module profile (each layer jitted alone on the real shapes; ms per step, "
+          "summed over the layers of a group; backward = fwd+bwd - fwd)")
     print(f"{'level':>5s} {'group':12s} {'layers':>6s} {'fwd ms':>8s} {'bwd ms':>8s} {'bwd/fwd':>7s} "
           f"{'GFLOP':>7s} {'MFU':>6s}")
     for r in prof["rows"]:

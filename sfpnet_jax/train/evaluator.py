@@ -20,7 +20,7 @@ a batch are stacked on an axis the step scans over, so one forward is compiled p
 from __future__ import annotations
 
 import time
-from typing import Any, Iterator, Sequence
+from typing import Iterator
 
 import jax
 import jax.numpy as jnp
