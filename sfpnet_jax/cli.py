@@ -47,7 +47,7 @@ def huge_pages_environment(environ: Mapping[str, str], libc: tuple[str, str] | N
 
     XLA:CPU allocates a step's temporaries afresh on every call, and glibc serves blocks above
     32 MB with a new ``mmap``: every step then faults in (and the kernel zeroes) gigabytes of 4 KB
-    pages, ~570k faults and 0.75 s of the paper-configuration step on a 2-core CPU. With
+    pages, ~570k faults and 0.55-0.75 s of the paper-configuration step on a 2-core CPU. With
     ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` (glibc >= 2.35) malloc advises transparent huge
     pages for those blocks, so a step faults ~1.6k 2 MB pages instead; results are unchanged.
     Nothing to do off Linux/glibc, below glibc 2.35, when transparent huge pages are off, when
