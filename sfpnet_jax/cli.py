@@ -31,7 +31,7 @@ from __future__ import annotations
 import os
 import platform
 import sys
-from typing import Callable, Mapping, MutableMapping, Sequence, TextIO
+from typing import Callable, Mapping, Sequence, TextIO
 
 from sfpnet_jax.errors import UserInputError
 
@@ -77,7 +77,7 @@ def huge_pages_environment(environ: Mapping[str, str], libc: tuple[str, str] | N
     return env
 
 
-def use_huge_pages(environ: MutableMapping[str, str] | None = None) -> None:
+def use_huge_pages(environ: Mapping[str, str] | None = None) -> None:
     """Restart this program with :func:`huge_pages_environment`'s environment when it gives one
     (``os.execve`` of the same interpreter and arguments, before any work is done; the tunable
     is read only at process start). Call it first thing in a program's ``__main__``; child
@@ -86,7 +86,7 @@ def use_huge_pages(environ: MutableMapping[str, str] | None = None) -> None:
     env = huge_pages_environment(environ)
     if env is None:
         return
-    argv = [sys.executable] + list(getattr(sys, "orig_argv", [sys.executable] + sys.argv)[1:])
+    argv = [sys.executable, *sys.orig_argv[1:]]            # interpreter options and -m kept
     sys.stdout.flush()
     sys.stderr.flush()
     try:

@@ -227,6 +227,12 @@ def _for_each_offset(groups, outer_init, inner_body, outer_finish, carry, chunk_
     return lax.fori_loop(0, groups["num_active"], outer, carry)
 
 
+def _chunk_plan(sub: int, w, in_s, out_s):
+    """Chunk rows, sub-tiles per chunk and the flat row lists a per-offset loop reads chunks from."""
+    rows = _chunk_rows(sub, w.shape[1], w.shape[2], in_s.size)
+    return rows, rows // sub, in_s.reshape(-1), out_s.reshape(-1)
+
+
 def _chunk(flat, j, sub, rows, spare=None):
     """Rows ``[j * sub, j * sub + rows)`` of a flat row list, plus the (dropped) ``spare`` row
     of the staging buffer when given (as :func:`_spare_slot` does for sub-tiles)."""
@@ -252,9 +258,7 @@ def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
         return _scatter_add_rows(acc, rows_out_ext, y, sorted_rows=True), buf
 
     if _per_offset(w):
-        rows = _chunk_rows(sub, w.shape[1], w.shape[2], in_s.size)
-        m = rows // sub
-        in_flat, out_flat = in_s.reshape(-1), out_s.reshape(-1)
+        rows, m, in_flat, out_flat = _chunk_plan(sub, w, in_s, out_s)
         big0 = jnp.zeros((rows + 1, x.shape[1]), x.dtype)
 
         def init(k, carry):
@@ -316,9 +320,7 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
         return dwk, dx, bx, bg
 
     if _per_offset(w):
-        rows = _chunk_rows(sub, w.shape[1], w.shape[2], in_s.size)
-        m = rows // sub
-        in_flat, out_flat = in_s.reshape(-1), out_s.reshape(-1)
+        rows, m, in_flat, out_flat = _chunk_plan(sub, w, in_s, out_s)
 
         def init(k, carry):
             dx, dw, bufs = carry
