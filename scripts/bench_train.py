@@ -3,7 +3,7 @@ step (paper configuration and the small default) on a standard simulated frame, 
 pipeline's frames/s, and optionally the embedded default run end to end.
 
     python scripts/bench_train.py [--configs paper,default] [--steps 5] [--json PATH]
-                                  [--profile] [--official DIR [--torch_threads 1]]
+                                  [--profile] [--official DIR [--torch_threads 1] [--rounds R]]
                                   [--pipeline] [--default-run]
 
 Each configuration runs in its own subprocess so that peak memory (max RSS) is its own. The
@@ -24,6 +24,9 @@ trained one step at a time (AdamW, one frame) on the same voxels, with ``--torch
 torch threads (their spconv CPU path is deterministic with 1). The CPU-only patches are
 applied at import time (stand-ins in ``sys.modules``, spconv's stream getter, the positional
 embedding's device); their files are not edited. Needs torch and spconv (``spconv`` extra).
+With ``--rounds R`` (R > 1) the two paper-config steps are interleaved: both networks stay warm
+in their own processes and take turns, ``--steps`` steps each per round, and the reported ratio
+is the median of the R rounds' ratios, so a shared machine's drift hits both sides alike.
 
 Target kept here, not in a unit test: ``python -m experiments.train`` (no arguments) finishes
 in at most 15 minutes on a 2-core CPU (``--default-run`` measures it).
@@ -96,7 +99,7 @@ def paper_frame_batch(which: str, voxel_size: float, batch: int, dtype: str):
 
 
 def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str = "float32",
-               profile: bool = False) -> dict:
+               profile: bool = False, serve: bool = False) -> dict:
     """Runs inside a subprocess: time the training step of one configuration (state replicated
     on the mesh, as the training loop holds it, so the step compiles once)."""
     import jax
@@ -123,11 +126,19 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        state, m = step(state, dev, key, sw)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
+
+    def run_steps(n: int) -> list[float]:
+        nonlocal state, m
+        out = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            state, m = step(state, dev, key, sw)
+            jax.block_until_ready(m)
+            out.append(time.perf_counter() - t0)
+        return out
+
+    rounds = _serve_rounds(run_steps, steps) if serve else [run_steps(steps)]
+    times = [t for r in rounds for t in r]
     med = float(np.median(times))
     dense = dense_matmul_flops()
     host0 = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], host)   # this device's slice
@@ -139,6 +150,7 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
         "points_per_frame": float(np.mean([len(f.points) for f in frames])),
         "voxels_per_frame": float(np.mean([len(v.coords) for v in fv])), "voxel_size": float(config.voxel_size),
         "first_step_s (compile+run)": compile_s, "step_s_median": med, "step_s_all": times,
+        "step_s_rounds": rounds,
         "frames_per_s": batch / med,
         "host_prep_s_per_frame": t_host, "host_frames_per_s_per_core": 1.0 / t_host,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -493,6 +505,84 @@ def print_profile(prof: dict, flops: dict, dense_flops: float, step_s: float) ->
 # The authors' network (their code, from the user's copy; never part of this project)
 
 
+# Interleaved rounds (``--rounds``): the two networks' step times drift with the load of a shared
+# machine (the same step measured 1.5x apart an hour later), so ours and theirs run in two warm
+# child processes that take turns, ``--steps`` steps each per round, and each round's ratio
+# compares steps measured minutes apart at most. Protocol on the children's stdin / stdout:
+# the child prints READY after its warm-up step, runs one round per RUN line (printing
+# TIMES <json list>) and returns its result at DONE.
+
+
+def _serve_rounds(run_steps, steps: int) -> list[list[float]]:
+    """In a child: answer RUN lines with a round of ``steps`` timed steps until DONE."""
+    rounds = []
+    print("READY", flush=True)
+    for line in sys.stdin:
+        if line.strip() == "DONE":
+            break
+        times = run_steps(steps)
+        rounds.append(times)
+        print("TIMES " + json.dumps(times), flush=True)
+    return rounds
+
+
+class _Child:
+    """A warm benchmark child process serving rounds (see :func:`_serve_rounds`)."""
+
+    def __init__(self, cmd: list[str], name: str):
+        self.name = name
+        self.err = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(cmd + ["--_serve"], cwd=REPO, stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=self.err, text=True,
+                                     env=dict(os.environ))
+
+    def _expect(self, tag: str) -> str:
+        for line in self.proc.stdout:
+            if line.startswith(tag):
+                return line[len(tag):].strip()
+        self.proc.wait()
+        self.err.seek(0)
+        raise RuntimeError(f"{self.name} benchmark child exited (code {self.proc.returncode}) "
+                           f"before {tag!r}:\n{self.err.read()[-3000:]}")
+
+    def ready(self) -> None:
+        self._expect("READY")
+
+    def round(self) -> list[float]:
+        self.proc.stdin.write("RUN\n")
+        self.proc.stdin.flush()
+        return json.loads(self._expect("TIMES"))
+
+    def result(self) -> dict:
+        self.proc.stdin.write("DONE\n")
+        self.proc.stdin.flush()
+        out = json.loads(self._expect("RESULT"))
+        self.proc.wait()
+        return out
+
+
+def interleaved_rounds(ours_cmd: list[str], theirs_cmd: list[str], rounds: int) -> tuple[dict, dict, list]:
+    """Ours and theirs, warm, taking turns for ``rounds`` rounds; returns both results and the
+    per-round ratios (median of our round over median of theirs)."""
+    import numpy as np
+
+    ours, theirs = _Child(ours_cmd, "sfpnet-jax"), _Child(theirs_cmd, "authors'")
+    try:
+        ours.ready()
+        theirs.ready()
+        ratios = []
+        for r in range(rounds):
+            a, b = ours.round(), theirs.round()
+            ratios.append(float(np.median(a) / np.median(b)))
+            print(f"round {r + 1}/{rounds}: ours {', '.join(f'{t:.2f}' for t in a)} s | theirs "
+                  f"{', '.join(f'{t:.2f}' for t in b)} s | ratio {ratios[-1]:.2f}x", flush=True)
+        return ours.result(), theirs.result(), ratios
+    finally:
+        for c in (ours, theirs):
+            if c.proc.poll() is None:
+                c.proc.kill()
+
+
 def _patch_official_imports() -> None:
     """Make the authors' code import and run on a CPU-only torch, without editing their files:
     a ``scatter_mean`` stand-in for ``torch_scatter`` (no CPU wheel here), ``timm``'s DropPath
@@ -538,7 +628,8 @@ def _patch_official_imports() -> None:
     spops.get_current_stream = lambda: 0
 
 
-def official_bench(official_dir: str, steps: int, voxel_size: float, threads: int) -> dict:
+def official_bench(official_dir: str, steps: int, voxel_size: float, threads: int,
+                   serve: bool = False) -> dict:
     """Runs inside a subprocess: the authors' ``Semantic`` network, paper configuration, one
     frame (the same voxels as ours), AdamW; median train step after warm-up."""
     import numpy as np
@@ -594,17 +685,25 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
         return loss.item()
 
     t0 = time.perf_counter()
-    step()
+    loss = step()
     first = time.perf_counter() - t0
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        loss = step()
-        times.append(time.perf_counter() - t0)
+
+    def run_steps(k: int) -> list[float]:
+        nonlocal loss
+        out = []
+        for _ in range(k):
+            t0 = time.perf_counter()
+            loss = step()
+            out.append(time.perf_counter() - t0)
+        return out
+
+    rounds = _serve_rounds(run_steps, steps) if serve else [run_steps(steps)]
+    times = [t for r in rounds for t in r]
     return {"config": "official", "torch_threads": threads, "torch": torch.__version__,
             "spconv": __import__("spconv").__version__, "voxels_per_frame": float(n),
             "params": sum(p.numel() for p in net.parameters()), "first_step_s": first,
-            "step_s_median": float(np.median(times)), "step_s_all": times, "loss": loss,
+            "step_s_median": float(np.median(times)), "step_s_all": times, "step_s_rounds": rounds,
+            "loss": loss,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
             "loss_fn": "cross-entropy (theirs trains with their own loss; the loss is negligible in time)"}
@@ -716,9 +815,14 @@ def main(argv=None) -> int:
                          "on the same voxels; needs torch and spconv (the 'spconv' extra)")
     ap.add_argument("--torch_threads", type=int, default=1,
                     help="torch threads for --official (spconv's CPU path is deterministic with 1)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="with --official: ours and theirs (the paper config), warm, take turns for "
+                         "this many rounds of --steps steps, and the ratio is the median of the rounds' "
+                         "ratios (robust to a shared machine's drift)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--_official", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--_serve", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.plot_from:
         if not args.default_run_plot:
@@ -728,18 +832,39 @@ def main(argv=None) -> int:
         return 0
     if args._official:
         print("RESULT" + json.dumps(official_bench(args._official, args.steps, args.paper_voxel_size,
-                                                   args.torch_threads)))
+                                                   args.torch_threads, args._serve)), flush=True)
         return 0
     if args._child:
         print("RESULT" + json.dumps(step_bench(args._child, args.steps, args.paper_voxel_size, args.batch,
-                                               args.dtype, args.profile)))
+                                               args.dtype, args.profile, args._serve)), flush=True)
         return 0
-    results = []
-    for which in [c for c in args.configs.split(",") if c]:
+    if args.rounds < 1:
+        ap.error("--rounds must be >= 1")
+    configs = [c for c in args.configs.split(",") if c]
+    interleave = bool(args.official) and args.rounds > 1
+    if interleave and "paper" not in configs:
+        ap.error("--rounds > 1 interleaves the paper config with --official: add paper to --configs")
+    if interleave and args.profile:
+        ap.error("--rounds > 1 and --profile do not combine (the profile would run between rounds)")
+
+    def child_cmd(which: str) -> list[str]:
         cmd = [sys.executable, __file__, "--_child", which, "--steps", str(args.steps), "--batch", str(args.batch),
                "--paper_voxel_size", str(args.paper_voxel_size), "--dtype", args.dtype]
-        if args.profile:
-            cmd.append("--profile")
+        return cmd + (["--profile"] if args.profile else [])
+
+    official_cmd = [sys.executable, __file__, "--_official", str(args.official), "--steps", str(args.steps),
+                    "--paper_voxel_size", str(args.paper_voxel_size), "--torch_threads", str(args.torch_threads)]
+    results, off, round_ratios = [], None, None
+    for which in configs:
+        if interleave and which == "paper":
+            try:
+                ours, off, round_ratios = interleaved_rounds(child_cmd("paper"), official_cmd, args.rounds)
+                results.append(ours)
+            except RuntimeError as e:
+                print(e, file=sys.stderr)
+                results.append({"config": which, "error": str(e)[-500:]})
+            continue
+        cmd = child_cmd(which)
         res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=dict(os.environ))
         if res.returncode != 0:
             print(res.stderr[-2000:], file=sys.stderr)
@@ -767,25 +892,33 @@ def main(argv=None) -> int:
             print_profile(r["profile"], {k: v * 1e9 for k, v in r["useful_gflop_parts"].items()},
                           r["dense_matmul_gflops"] * 1e9, r["step_s_median"])
     out = {"steps": results}
-    if args.official:
-        cmd = [sys.executable, __file__, "--_official", args.official, "--steps", str(args.steps),
-               "--paper_voxel_size", str(args.paper_voxel_size), "--torch_threads", str(args.torch_threads)]
-        res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=dict(os.environ))
+    if args.official and not interleave:
+        res = subprocess.run(official_cmd, cwd=REPO, capture_output=True, text=True, env=dict(os.environ))
         if res.returncode != 0:
             print(res.stderr[-3000:], file=sys.stderr)
             out["official"] = {"error": res.stderr[-1000:]}
         else:
-            off = out["official"] = json.loads(res.stdout.split("RESULT")[-1])
-            print(f"authors' network ({args.official}; torch {off['torch']}, spconv {off['spconv']}, "
-                  f"{off['torch_threads']} torch thread(s)): {off['params']:,d} params, {off['voxels_per_frame']:.0f} "
-                  f"voxels, train step {off['step_s_median']:.2f} s median (steps "
-                  f"{', '.join(f'{t:.2f}' for t in off['step_s_all'])}), peak {off['peak_rss_mb']:.0f} MB")
-            for r in results:
-                if r.get("config") == "paper" and "step_s_median" in r:
-                    ratio = r["step_s_median"] / off["step_s_median"]
-                    out["paper_over_official"] = ratio
-                    print(f"paper config: ours {r['step_s_median']:.2f} s / theirs {off['step_s_median']:.2f} s "
-                          f"= {ratio:.2f}x (target <= 0.5x)")
+            off = json.loads(res.stdout.split("RESULT")[-1])
+    if off is not None:
+        out["official"] = off
+        print(f"authors' network ({args.official}; torch {off['torch']}, spconv {off['spconv']}, "
+              f"{off['torch_threads']} torch thread(s)): {off['params']:,d} params, {off['voxels_per_frame']:.0f} "
+              f"voxels, train step {off['step_s_median']:.2f} s median (steps "
+              f"{', '.join(f'{t:.2f}' for t in off['step_s_all'])}), peak {off['peak_rss_mb']:.0f} MB")
+        for r in results:
+            if r.get("config") == "paper" and "step_s_median" in r:
+                ratio = r["step_s_median"] / off["step_s_median"]
+                out["paper_over_official"] = ratio
+                print(f"paper config: ours {r['step_s_median']:.2f} s / theirs {off['step_s_median']:.2f} s "
+                      f"= {ratio:.2f}x (target <= 0.5x)")
+                if round_ratios:
+                    import numpy as np
+
+                    out["paper_over_official_rounds"] = round_ratios
+                    out["paper_over_official_median_of_rounds"] = float(np.median(round_ratios))
+                    print(f"interleaved, {len(round_ratios)} rounds of {args.steps} steps each: ratio per "
+                          f"round {', '.join(f'{x:.2f}' for x in round_ratios)}; median "
+                          f"{np.median(round_ratios):.2f}x")
     if args.pipeline:
         out["pipeline"] = pipeline_bench(10)
         print(f"input pipeline (default config): {out['pipeline']['pipeline_frames_per_s']:.2f} frames/s "
