@@ -125,7 +125,6 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     state, m = step(state, dev, key, sw)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
-    times = []
 
     def run_steps(n: int) -> list[float]:
         nonlocal state, m
@@ -506,9 +505,9 @@ def print_profile(prof: dict, flops: dict, dense_flops: float, step_s: float) ->
 
 
 # Interleaved rounds (``--rounds``): the two networks' step times drift with the load of a shared
-# machine (the same step measured 1.5x apart an hour later), so ours and theirs run in two warm
-# child processes that take turns, ``--steps`` steps each per round, and each round's ratio
-# compares steps measured minutes apart at most. Protocol on the children's stdin / stdout:
+# machine (measured here: our paper step 7.45-10.52 s within four minutes), so ours and theirs
+# run in two warm child processes that take turns, ``--steps`` steps each per round, and each
+# round's ratio compares steps measured minutes apart at most. Protocol on the children's stdin / stdout:
 # the child prints READY after its warm-up step, runs one round per RUN line (printing
 # TIMES <json list>) and returns its result at DONE.
 
