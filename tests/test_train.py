@@ -127,7 +127,8 @@ out = {{}}
 for ndev in (1, 2):
     mesh = parallel.make_mesh(ndev)
     model = train_step.create_model(mcfg)
-    state = train_state.create_train_state(mcfg, optimizer, 0)
+    # replicated on the mesh, as the loop holds it: an uncommitted state would compile the step twice
+    state = parallel.replicate(parallel.fetch(train_state.create_train_state(mcfg, optimizer, 0)), mesh)
     step = train_step.make_train_step(model, optimizer, schedule, cfg.loss, info.ignore_label, mesh)
     batch = next(input_pipeline.train_batches(ds, cfg, mcfg, ndev, 0))
     state, metrics = step(state, parallel.shard_batch(batch, mesh), jax.random.PRNGKey(0), Switches.full(3))
