@@ -1,7 +1,6 @@
 """The engine's operators reproduce spconv's outputs on the authors' test vectors
 (``operators.npz``, one LiDAR frame, weights in spconv's layout)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
