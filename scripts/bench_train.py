@@ -70,6 +70,16 @@ def dense_matmul_flops(repeats: int = 5, n: int = 2048) -> float:
     return 2 * n**3 / _time(f, a, repeats=repeats)
 
 
+def device_peak_mb() -> float | None:
+    """Peak memory in use on the first device so far, in MB, where the backend counts it
+    (GPU/TPU; None on CPU, whose peak is the process's RSS)."""
+    import jax
+
+    stats = jax.local_devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return None if peak is None else peak / 2**20
+
+
 def paper_frame_batch(which: str, voxel_size: float, batch: int, dtype: str):
     """Config, model config, voxelized frames and the packed host batch of the benchmark."""
     import numpy as np
@@ -153,6 +163,7 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
         "frames_per_s": batch / med,
         "host_prep_s_per_frame": t_host, "host_frames_per_s_per_core": 1.0 / t_host,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "device": str(jax.local_devices()[0].device_kind), "device_peak_mb": device_peak_mb(),
         "loss": float(np.asarray(m["loss"])),
         "useful_gflop": flops["total"] / 1e9, "useful_gflop_parts": {k: v / 1e9 for k, v in flops.items()},
         "dense_matmul_gflops": dense / 1e9, "mfu": flops["total"] / med / dense,
@@ -887,6 +898,8 @@ def main(argv=None) -> int:
         print(f"{r['config']}: useful FLOP per step {r['useful_gflop']:.1f} GFLOP (real pairs only: convs "
               f"forward + dx + dW, linear layers); dense f32 matmul {r['dense_matmul_gflops']:.0f} GFLOP/s "
               f"in the same run; MFU {r['mfu']:.1%}; steps {', '.join(f'{t:.2f}' for t in r['step_s_all'])} s")
+        if r.get("device_peak_mb") is not None:
+            print(f"{r['config']}: on {r['device']}, peak device memory {r['device_peak_mb']:.0f} MB")
         if "profile" in r:
             print_profile(r["profile"], {k: v * 1e9 for k, v in r["useful_gflop_parts"].items()},
                           r["dense_matmul_gflops"] * 1e9, r["step_s_median"])
