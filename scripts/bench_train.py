@@ -16,7 +16,8 @@ every sparse conv's forward, input gradient and weight gradient, the linear laye
 ``--profile``: a per-module breakdown, per U-Net level (focal convs k3/k5/k7 with their GELU,
 residual convs, down/up, linear layers, BatchNorm+ReLU/LayerNorm, optimizer update; forward
 and backward), every layer jitted alone on the real rulebooks and capacities (read off the
-parameter tree), plus the step's own program cut into forward / forward+backward / whole step.
+parameter tree), plus the step's own program cut into forward / forward+backward / whole step
+(the three timed in turns, 3 rounds).
 
 ``--official DIR``: the authors' ``Semantic`` network built from the user's copy of their
 repository (``DIR/model/backbone.py``; never copied into this project), paper configuration,
@@ -171,7 +172,7 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
     }
     if profile:
-        out["in_situ"] = in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, med)
+        out["in_situ"], state = in_situ_split(model, model_cfg, config, info, mesh, step, state, dev, key, sw)
         out["trace"] = trace_categories(lambda s: step(s, dev, key, sw)[1], state)
     del state
     if profile:
@@ -185,10 +186,17 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
     return out
 
 
-def in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, step_s: float) -> dict:
+def in_situ_split(model, model_cfg, config, info, mesh, step, state, dev, key, sw,
+                  rounds: int = 3) -> tuple[dict, object]:
     """The step's own program cut in three, on the loop's state and batch: the forward pass
-    alone, forward + backward (loss and gradients, no update), and the whole step."""
+    alone, forward + backward (loss and gradients, no update), and the whole step. The three
+    take turns, one call each per round, so that the machine's drift falls on all three alike
+    (timed one after the other, a drifting machine made the difference of two medians
+    meaningless); each part is the median over the rounds, ``update_s`` the median of the
+    rounds' step - (forward + backward). Returns the split and the state after the steps
+    (``step`` donates its input)."""
     import jax
+    import numpy as np
     from jax.sharding import PartitionSpec as P
 
     from sfpnet_jax.train.step import make_grad_step
@@ -202,10 +210,24 @@ def in_situ_split(model, model_cfg, config, info, mesh, state, dev, key, sw, ste
     fwd = jax.jit(jax.shard_map(forward, mesh=mesh, in_specs=(P(), P(mesh.axis_names[0]), P(), P()),
                                 out_specs=P(), check_vma=False))
     grad = make_grad_step(model, config.loss, info.ignore_label, mesh)
-    t_f = _time(fwd, state, dev, key, sw, repeats=3)
-    t_g = _time(lambda *a: grad(*a).loss, state, dev, key, sw, repeats=3)
-    return {"forward_s": t_f, "forward_backward_s": t_g, "backward_s": t_g - t_f,
-            "step_s": step_s, "update_s": step_s - t_g}
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        return time.perf_counter() - t0, out
+
+    jax.block_until_ready((fwd(state, dev, key, sw), grad(state, dev, key, sw).loss))   # compile + warm-up
+    t_f, t_g, t_s = [], [], []
+    for _ in range(rounds):
+        t_f.append(timed(lambda: fwd(state, dev, key, sw))[0])
+        t_g.append(timed(lambda: grad(state, dev, key, sw).loss)[0])
+        t, (state, _) = timed(lambda: step(state, dev, key, sw))
+        t_s.append(t)
+    med = lambda xs: float(np.median(xs))  # noqa: E731
+    split = {"forward_s": med(t_f), "forward_backward_s": med(t_g), "backward_s": med(t_g) - med(t_f),
+             "step_s": med(t_s), "update_s": med(np.subtract(t_s, t_g)),
+             "rounds": {"forward_s": t_f, "forward_backward_s": t_g, "step_s": t_s}}
+    return split, state
 
 
 def trace_categories(fn, *args, top: int = 16) -> list[dict]:
@@ -501,7 +523,8 @@ def print_profile(prof: dict, flops: dict, dense_flops: float, step_s: float) ->
     if "in_situ" in prof:
         s = prof["in_situ"]
         print(f"in the step's own program: forward {s['forward_s']:.2f} s, backward {s['backward_s']:.2f} s, "
-              f"optimizer update and the rest {s['update_s']:.2f} s (step {s['step_s']:.2f} s)")
+              f"optimizer update and the rest {s['update_s']:.2f} s (step {s['step_s']:.2f} s; "
+              f"{len(s['rounds']['step_s'])} interleaved rounds)")
     if "trace" in prof:
         print("XLA:CPU thunk time of one traced step by op kind (loops include their bodies, so rows overlap):")
         for t in prof["trace"]:
