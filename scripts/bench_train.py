@@ -192,8 +192,8 @@ def in_situ_split(model, model_cfg, config, info, mesh, step, state, dev, key, s
     alone, forward + backward (loss and gradients, no update), and the whole step. The three
     take turns, one call each per round, so that the machine's drift falls on all three alike
     (timed one after the other, a drifting machine made the difference of two medians
-    meaningless); each part is the median over the rounds, ``update_s`` the median of the
-    rounds' step - (forward + backward). Returns the split and the state after the steps
+    meaningless); each part is the median over the rounds, ``backward_s`` and ``update_s`` the
+    medians of the rounds' differences (forward + backward - forward, step - forward + backward). Returns the split and the state after the steps
     (``step`` donates its input)."""
     import jax
     import numpy as np
@@ -224,7 +224,7 @@ def in_situ_split(model, model_cfg, config, info, mesh, step, state, dev, key, s
         t, (state, _) = timed(lambda: step(state, dev, key, sw))
         t_s.append(t)
     med = lambda xs: float(np.median(xs))  # noqa: E731
-    split = {"forward_s": med(t_f), "forward_backward_s": med(t_g), "backward_s": med(t_g) - med(t_f),
+    split = {"forward_s": med(t_f), "forward_backward_s": med(t_g), "backward_s": med(np.subtract(t_g, t_f)),
              "step_s": med(t_s), "update_s": med(np.subtract(t_s, t_g)),
              "rounds": {"forward_s": t_f, "forward_backward_s": t_g, "step_s": t_s}}
     return split, state

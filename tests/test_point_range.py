@@ -3,7 +3,6 @@ so evaluation and prediction never fall back to the padding row (which argmax wo
 class 0). A point far outside gets the prediction of its clamped voxel, and the confusion matrix
 counts every labelled point exactly once."""
 
-
 import jax
 import numpy as np
 import pytest
