@@ -17,18 +17,41 @@ batch builder), :mod:`~.capacity` (capacity and padding policy), :mod:`~.ops` (d
 operators), :mod:`~.nn` (Flax layers), :mod:`~.spconv_layout` (spconv weight layout).
 """
 
-from sfpnet_jax.sparse import ops, tables
-from sfpnet_jax.sparse.batch import (FrameVoxels, Level, MissingKernelError, SparseBatch,
-                                     build_batch, check_kernels, placeholder_batch)
-from sfpnet_jax.sparse.capacity import (CapacityError, CapacityPolicy, ShapeStabilizer,
-                                        count_shapes, repad, shape_signature, stack_for_devices)
-from sfpnet_jax.sparse.nn import (BatchNorm, DownConv3d, LayerNorm, SubMConv3d, UpConv3d,
-                                  masked_moments, torch_bias_init, torch_default_init)
-from sfpnet_jax.sparse.ops import (Rulebook, batch_norm, broadcast_segments, down_conv,
-                                   layer_norm, pointwise_conv, segment_mean, sparse_conv,
-                                   subm_conv, up_conv)
+import importlib
+
+# NumPy-only modules, imported eagerly (``voxelize`` is the function, as before).
+from sfpnet_jax.sparse import tables
 from sfpnet_jax.sparse.tables import DEFAULT_TILE, KernelSpec, TableError
 from sfpnet_jax.sparse.voxelize import VoxelizationError, Voxels, voxelize
+
+# Lazy (PEP 562): ``import sfpnet_jax.sparse.voxelize`` / ``.tables`` must not pull in Flax
+# (the deployment runtime, sfpnet_jax.deploy, uses the host NumPy code without it). Each public
+# name is imported from its module on first access.
+_SOURCES = {
+    "ops": None, "batch": None, "capacity": None, "nn": None, "spconv_layout": None,
+    **dict.fromkeys(("FrameVoxels", "Level", "MissingKernelError", "SparseBatch", "build_batch",
+                     "check_kernels", "placeholder_batch"), "batch"),
+    **dict.fromkeys(("CapacityError", "CapacityPolicy", "ShapeStabilizer", "count_shapes", "repad",
+                     "shape_signature", "stack_for_devices"), "capacity"),
+    **dict.fromkeys(("BatchNorm", "DownConv3d", "LayerNorm", "SubMConv3d", "UpConv3d",
+                     "masked_moments", "torch_bias_init", "torch_default_init"), "nn"),
+    **dict.fromkeys(("Rulebook", "batch_norm", "broadcast_segments", "down_conv", "layer_norm",
+                     "pointwise_conv", "segment_mean", "sparse_conv", "subm_conv", "up_conv"), "ops"),
+}
+
+
+def __getattr__(name: str):
+    if name not in _SOURCES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    module = _SOURCES[name]
+    if module is None:
+        return importlib.import_module(f"{__name__}.{name}")
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_SOURCES))
+
 
 __all__ = [
     # host: voxelization, rulebooks, batches, capacities
