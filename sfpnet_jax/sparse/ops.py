@@ -11,13 +11,27 @@ The core is :func:`sparse_conv`, one gather -> matmul -> scatter per rulebook ti
   carry, so no ``[pairs, C]`` intermediate is ever materialised (on CPU the page faults of
   large temporaries cost more than the arithmetic), and a hand-written backward pass that
   computes the input and weight gradients in one sweep over the tiles.
-* ``"flat"`` (default on GPU/TPU): all tiles at once (gather, batched matmul with per-tile
-  weights, scatter-add), which suits accelerators with high memory bandwidth.
+* ``"flat"``: all tiles at once (gather, batched matmul with per-tile weights, scatter-add)
+  under plain autodiff, which saves every gathered ``[pairs, C]`` block and per-tile weight copy
+  for the backward pass (kept for comparison and for export).
+* ``"chunked"`` (default on GPU/TPU, alias ``"accelerator"``): a custom VJP whose residuals are
+  only the conv's inputs; forward and backward run a ``lax.scan`` over chunks of tiles, each a
+  flat gather -> batched matmul (per-tile weights ``w[kernel]`` of the chunk only) ->
+  scatter-add, with a chunk's temporaries bounded by ``chunk_bytes`` (default 256 MiB); the
+  backward recomputes each chunk's gathers and produces dx and dW.
+* ``"grouped"``: ``"chunked"`` with the per-tile weight copies replaced by
+  ``jax.lax.ragged_dot`` over the chunk's tiles sorted by kernel offset (each offset's weight
+  read once). Opt-in only: XLA:CPU and (by default) XLA:GPU expand ``ragged_dot`` into a dense
+  zero-padded product over all K offsets (K times the FLOPs; see docs/memory.md).
+
+Selection: the ``impl`` argument; ``"auto"`` reads the environment variable
+``SFPNET_CONV_IMPL`` when set, else picks ``"scan"`` on CPU and ``"accelerator"`` elsewhere.
 """
 
 from __future__ import annotations
 
 import functools
+import os
 from typing import Literal
 
 import jax
@@ -25,9 +39,20 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
+from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.sparse.tables import KernelSpec
 
-Impl = Literal["scan", "flat", "auto"]
+Impl = Literal["scan", "flat", "chunked", "grouped", "accelerator", "auto"]
+IMPLS: tuple[str, ...] = ("scan", "flat", "chunked", "grouped", "accelerator", "auto")
+ENV_IMPL = "SFPNET_CONV_IMPL"
+# What "accelerator" (and "auto" off CPU) means: the chunked custom-VJP lowering.
+ACCELERATOR_IMPL = "chunked"
+# Bound on one chunk's temporaries in the chunked / grouped lowerings.
+DEFAULT_CHUNK_BYTES = 256 << 20
+
+
+class ConvImplError(UserInputError):
+    """A bad sparse-convolution lowering name or chunk size (argument, config or environment)."""
 
 
 @struct.dataclass
@@ -51,12 +76,31 @@ class Rulebook:
         return Rulebook(in_rows=self.out_rows, out_rows=self.in_rows, kernel=self.kernel)
 
 
-def _resolve(impl: Impl) -> str:
+def resolve_impl(impl: Impl = "auto") -> str:
+    """The concrete lowering (``scan``, ``flat``, ``chunked`` or ``grouped``) that ``impl``
+    selects: ``auto`` defers to ``$SFPNET_CONV_IMPL`` when set, then to the backend (CPU ->
+    ``scan``, GPU/TPU -> ``accelerator``); ``accelerator`` is :data:`ACCELERATOR_IMPL`."""
+    source = "impl"
     if impl == "auto":
-        return "scan" if jax.default_backend() == "cpu" else "flat"
-    if impl not in ("scan", "flat"):
-        raise ValueError(f"impl must be 'scan', 'flat' or 'auto', got {impl!r}")
-    return impl
+        env = os.environ.get(ENV_IMPL, "").strip()
+        if env:
+            impl, source = env, f"environment variable {ENV_IMPL}"
+    if impl not in IMPLS:
+        raise ConvImplError(f"{source} must be one of {', '.join(IMPLS)}; got {impl!r}")
+    if impl == "auto":
+        impl = "scan" if jax.default_backend() == "cpu" else "accelerator"
+    return ACCELERATOR_IMPL if impl == "accelerator" else impl
+
+
+_resolve = resolve_impl
+
+
+def _check_chunk_bytes(chunk_bytes: int | None) -> int:
+    if chunk_bytes is None:
+        return DEFAULT_CHUNK_BYTES
+    if isinstance(chunk_bytes, bool) or not isinstance(chunk_bytes, int) or chunk_bytes <= 0:
+        raise ConvImplError(f"chunk_bytes must be a positive number of bytes, got {chunk_bytes!r}")
+    return chunk_bytes
 
 
 def _pad_rows(x: jax.Array, n: int) -> jax.Array:
@@ -403,6 +447,165 @@ def _scan_subm_bwd(center, res, g):
 _scan_subm.defvjp(_scan_subm_fwd, _scan_subm_bwd)
 
 
+# --------------------------------------------------------------------------------------------
+# The accelerator lowering ("chunked" / "grouped"): a custom VJP over chunks of tiles.
+#
+# ``flat`` under autodiff keeps, for the backward pass, the gathered ``[T, tile, C]`` inputs and
+# the per-tile weight copies ``w[kernel]`` ``[T, C, D]`` of every conv of the network at once
+# (16.9 GB of temporaries for the paper step at 114k voxels on one frame). Here the residuals are
+# the conv's inputs only (x, w, the rulebook, all alive anyway), and forward and backward visit
+# the tiles in chunks of ``m`` tiles whose temporaries (gathered rows, products, the chunk's
+# weight copies, its dW terms) fit ``chunk_bytes``: a conv's working set is one chunk, and the
+# scan's body buffers are reused from chunk to chunk. Output rows repeat across the tiles of a
+# chunk (a voxel receives pairs of several offsets), so the scatter-adds are not unique.
+
+_ROW_GATHER_ANY = dict(mode=_FILL, fill_value=0, unique_indices=False, indices_are_sorted=False)
+
+
+def _gather_any(src, rows):
+    """Rows ``src[rows]`` (rows may repeat; out-of-range rows read as zero)."""
+    return lax.gather(src, rows[:, None], _ROW_GATHER, (1, src.shape[1]), **_ROW_GATHER_ANY)
+
+
+def _scatter_add_any(dst, rows, upd):
+    """``dst[rows] += upd`` with repeated rows summed and out-of-range rows dropped."""
+    return lax.scatter_add(dst, rows[:, None], upd, _ROW_SCATTER, mode=_FILL,
+                           unique_indices=False, indices_are_sorted=False)
+
+
+def chunk_tiles(num_tiles: int, tile: int, c: int, d: int, itemsize: int,
+                chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> int:
+    """Tiles per chunk: as many as keep one chunk's temporaries within ``chunk_bytes`` (at
+    least 1, at most ``num_tiles``). Per tile the backward, the larger of the two passes, holds
+    the gathered inputs ``[tile, C]``, gathered output gradients ``[tile, D]``, the input
+    gradient terms ``[tile, C]``, the weight copy and the dW term (``[C, D]`` each)."""
+    per_tile = itemsize * (tile * (2 * c + d) + 2 * c * d)
+    return int(max(1, min(num_tiles, chunk_bytes // per_tile)))
+
+
+def _chunked_rulebook(in_rows, out_rows, kernel, num_in: int, num_out: int, m: int,
+                      num_kernels: int, grouped: bool):
+    """The tiles as ``[num_chunks, m, tile]`` (``[num_chunks, m]`` kernels), the last chunk
+    filled with padding tiles (sentinel rows ``num_in + p`` / ``num_out + p``: zero inputs,
+    dropped outputs). ``grouped``: tiles sorted by kernel offset (stable), padding tiles (first
+    row a sentinel) counted under the last offset, so every chunk is grouped for ragged_dot."""
+    t, tile = in_rows.shape
+    if grouped:
+        key = jnp.where(in_rows[:, 0] < num_in, kernel, num_kernels - 1)
+        order = jnp.argsort(key, stable=True)
+        in_rows, out_rows, kernel = in_rows[order], out_rows[order], key[order]
+    nc = -(-t // m)
+    extra = nc * m - t
+    if extra:
+        p = jnp.arange(tile, dtype=in_rows.dtype)
+        in_rows = jnp.concatenate([in_rows, jnp.broadcast_to(num_in + p, (extra, tile))])
+        out_rows = jnp.concatenate([out_rows, jnp.broadcast_to(num_out + p, (extra, tile))])
+        fill = num_kernels - 1 if grouped else 0
+        kernel = jnp.concatenate([kernel, jnp.full((extra,), fill, kernel.dtype)])
+    return (in_rows.reshape(nc, m, tile), out_rows.reshape(nc, m, tile),
+            kernel.reshape(nc, m).astype(jnp.int32))
+
+
+def _group_sizes(k, tile: int, num_kernels: int):
+    """Rows per kernel offset of one chunk (its tiles are sorted by offset)."""
+    return jax.ops.segment_sum(jnp.full(k.shape, tile, jnp.int32), k, num_kernels)
+
+
+def _chunked_setup(x, w, in_rows, out_rows, kernel, num_out, chunk_bytes, grouped):
+    t, tile = in_rows.shape
+    m = chunk_tiles(t, tile, w.shape[1], w.shape[2], jnp.dtype(jnp.result_type(x, w)).itemsize,
+                    chunk_bytes)
+    return _chunked_rulebook(in_rows, out_rows, kernel, x.shape[0], num_out, m, w.shape[0],
+                             grouped)
+
+
+def _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped):
+    """acc0 + sum over chunks of scatter(gather(x, in) @ w[k], out)."""
+    dt = acc0.dtype
+    x, w = jnp.asarray(x), jnp.asarray(w)
+    tile = in_rows.shape[1]
+    ic, oc, kc = _chunked_setup(x, w, in_rows, out_rows, kernel, acc0.shape[0], chunk_bytes, grouped)
+    m = kc.shape[1]
+
+    def body(acc, chunk):
+        ir, orr, k = chunk
+        xg = _gather_any(x, ir.reshape(-1))                                      # [m * tile, C]
+        if grouped:
+            y = lax.ragged_dot(xg, w, _group_sizes(k, tile, w.shape[0]), preferred_element_type=dt)
+        else:
+            y = jnp.einsum("tnc,tcd->tnd", xg.reshape(m, tile, -1), w[k],
+                           preferred_element_type=dt).reshape(m * tile, -1)
+        return _scatter_add_any(acc, orr.reshape(-1), y), None
+
+    acc, _ = lax.scan(body, acc0, (ic, oc, kc))
+    return acc
+
+
+def _chunked_backward(x, w, in_rows, out_rows, kernel, g, dx0, dw0, chunk_bytes, grouped):
+    """(dx0, dw0) + the input and weight gradients of :func:`_chunked_forward`, recomputing
+    each chunk's gathers."""
+    tile = in_rows.shape[1]
+    x, w = jnp.asarray(x), jnp.asarray(w)
+    g = g.astype(x.dtype)
+    ic, oc, kc = _chunked_setup(x, w, in_rows, out_rows, kernel, g.shape[0], chunk_bytes, grouped)
+    m = kc.shape[1]
+
+    def body(carry, chunk):
+        dx, dw = carry
+        ir, orr, k = chunk
+        rows_in = ir.reshape(-1)
+        xg = _gather_any(x, rows_in)                                             # [m * tile, C]
+        gg = _gather_any(g, orr.reshape(-1))                                     # [m * tile, D]
+        if grouped:
+            gs = _group_sizes(k, tile, w.shape[0])
+            _, vjp = jax.vjp(lambda xg, w: lax.ragged_dot(xg, w, gs), xg, w)
+            dxg, dwc = vjp(gg)
+            dw = dw + dwc.astype(dw.dtype)
+        else:
+            dxg = jnp.einsum("tnd,tcd->tnc", gg.reshape(m, tile, -1), w[k]).reshape(m * tile, -1)
+            dwk = jnp.einsum("tnc,tnd->tcd", xg.reshape(m, tile, -1), gg.reshape(m, tile, -1))
+            dw = dw.at[k].add(dwk.astype(dw.dtype))
+        dx = _scatter_add_any(dx, rows_in, dxg.astype(dx.dtype))
+        return (dx, dw), None
+
+    (dx, dw), _ = lax.scan(body, (dx0, dw0), (ic, oc, kc))
+    return dx, dw
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
+def _chunked_conv(x, w, in_rows, out_rows, kernel, num_out, center, chunk_bytes, grouped):
+    """Sparse conv of the chunked lowering; ``center >= 0``: submanifold (output rows = input
+    rows), the centre tap applied densely first (the rulebook excludes it)."""
+    dt = jnp.result_type(x, w)
+    if center >= 0:
+        acc0 = jnp.dot(x, w[center], preferred_element_type=dt)
+    else:
+        acc0 = jnp.zeros((num_out, w.shape[-1]), dt)
+    return _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped)
+
+
+def _chunked_conv_fwd(x, w, in_rows, out_rows, kernel, num_out, center, chunk_bytes, grouped):
+    y = _chunked_conv(x, w, in_rows, out_rows, kernel, num_out, center, chunk_bytes, grouped)
+    return y, (x, w, in_rows, out_rows, kernel)
+
+
+def _chunked_conv_bwd(num_out, center, chunk_bytes, grouped, res, g):
+    x, w, in_rows, out_rows, kernel = res
+    gx = g.astype(x.dtype)
+    dw0 = jnp.zeros(w.shape, w.dtype)
+    if center >= 0:
+        dx0 = lax.dot_general(gx, w[center], (((1,), (1,)), ((), ()))).astype(x.dtype)
+        dwc = lax.dot_general(x, gx, (((0,), (0,)), ((), ())))
+        dw0 = dw0.at[center].set(dwc.astype(w.dtype))
+    else:
+        dx0 = jnp.zeros(x.shape, x.dtype)
+    dx, dw = _chunked_backward(x, w, in_rows, out_rows, kernel, gx, dx0, dw0, chunk_bytes, grouped)
+    return dx, dw, None, None, None
+
+
+_chunked_conv.defvjp(_chunked_conv_fwd, _chunked_conv_bwd)
+
+
 def _flat_conv(x, w, in_rows, out_rows, kernel, num_out):
     tile = in_rows.shape[1]
     xp = _pad_rows(x, tile)
@@ -414,22 +617,31 @@ def _flat_conv(x, w, in_rows, out_rows, kernel, num_out):
 
 
 def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: int,
-                *, impl: Impl = "auto") -> jax.Array:
+                *, impl: Impl = "auto", chunk_bytes: int | None = None) -> jax.Array:
     """``out[o] = sum over pairs (i, o, k) of x[i] @ weight[k]``.
 
-    x: [N_in, C]; weight: [K, C, D]; returns [num_out, D].
+    x: [N_in, C]; weight: [K, C, D]; returns [num_out, D]. ``impl`` picks the lowering (see the
+    module docstring); ``chunk_bytes`` bounds one chunk's temporaries in the chunked/grouped
+    lowerings (default :data:`DEFAULT_CHUNK_BYTES`).
     """
     if x.ndim != 2 or weight.ndim != 3 or weight.shape[1] != x.shape[1]:
         raise ValueError(f"sparse_conv: x {x.shape} and weight {weight.shape} do not agree "
                          "(expected x [N, C], weight [K, C, D])")
+    kind = resolve_impl(impl)
+    chunk_bytes = _check_chunk_bytes(chunk_bytes)
     if rulebook.in_rows.shape[0] == 0:
         return jnp.zeros((num_out, weight.shape[-1]), jnp.result_type(x, weight))
-    fn = _scan_conv if _resolve(impl) == "scan" else _flat_conv
-    return fn(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel, num_out)
+    args = (x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel, num_out)
+    if kind == "scan":
+        return _scan_conv(*args)
+    if kind == "flat":
+        return _flat_conv(*args)
+    return _chunked_conv(*args, -1, chunk_bytes, kind == "grouped")
 
 
 def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, spec: KernelSpec,
-              bias: jax.Array | None = None, *, impl: Impl = "auto") -> jax.Array:
+              bias: jax.Array | None = None, *, impl: Impl = "auto",
+              chunk_bytes: int | None = None) -> jax.Array:
     """Submanifold convolution of kernel ``spec``: output rows = input rows.
 
     weight: [K, C, D] (K = ``spec.volume``, C-order kernel index); the zero offset
@@ -441,14 +653,21 @@ def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, spec: KernelS
         raise ValueError(f"subm_conv: weight {weight.shape} has {weight.shape[0]} taps, kernel "
                          f"{spec.name} has {spec.volume}")
     center = spec.center
-    if (weight.shape[0] > 1 and rulebook.in_rows.shape[0] > 0 and _resolve(impl) == "scan"
-            and x.ndim == 2 and weight.ndim == 3 and weight.shape[1] == x.shape[1]):
+    kind = resolve_impl(impl)
+    chunk_bytes = _check_chunk_bytes(chunk_bytes)
+    fused = (weight.shape[0] > 1 and rulebook.in_rows.shape[0] > 0 and x.ndim == 2
+             and weight.ndim == 3 and weight.shape[1] == x.shape[1])
+    if fused and kind == "scan":
         out = _scan_subm(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel,
                          int(center))
+    elif fused and kind in ("chunked", "grouped"):
+        out = _chunked_conv(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel,
+                            x.shape[0], int(center), chunk_bytes, kind == "grouped")
     else:
         out = jnp.dot(x, weight[center])
         if weight.shape[0] > 1:
-            out = out + sparse_conv(x, weight, rulebook, x.shape[0], impl=impl)
+            out = out + sparse_conv(x, weight, rulebook, x.shape[0], impl=kind,
+                                    chunk_bytes=chunk_bytes)
     if bias is not None:
         out = out + bias
     return out
@@ -461,16 +680,17 @@ def pointwise_conv(x: jax.Array, weight: jax.Array, bias: jax.Array | None = Non
 
 
 def down_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_coarse: int,
-              *, impl: Impl = "auto") -> jax.Array:
+              *, impl: Impl = "auto", chunk_bytes: int | None = None) -> jax.Array:
     """Stride-2 kernel-2 convolution fine -> coarse. weight: [8, C, D]."""
-    return sparse_conv(x, weight, rulebook, num_coarse, impl=impl)
+    return sparse_conv(x, weight, rulebook, num_coarse, impl=impl, chunk_bytes=chunk_bytes)
 
 
 def up_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_fine: int,
-            *, impl: Impl = "auto") -> jax.Array:
+            *, impl: Impl = "auto", chunk_bytes: int | None = None) -> jax.Array:
     """Inverse of :func:`down_conv` (its transpose pattern) coarse -> fine. ``rulebook`` is the
     down rulebook; weight: [8, C_coarse, D_fine]."""
-    return sparse_conv(x, weight, rulebook.transpose(), num_fine, impl=impl)
+    return sparse_conv(x, weight, rulebook.transpose(), num_fine, impl=impl,
+                       chunk_bytes=chunk_bytes)
 
 
 # --------------------------------------------------------------------------------------------
