@@ -1,0 +1,262 @@
+"""Export a trained SFPNet as ``jax.export`` programs, one per capacity bucket, with a
+``meta.json`` that lets :class:`~sfpnet_jax.deploy.runtime.Segmenter` run it without the model
+code.
+
+The exported function is eval-mode inference with the weights closed over as constants::
+
+    (feats, xyz, counts, rulebooks..., point_voxel) -> (voxel logits [V0, K] float32,
+                                                        point labels [P_cap] int32)
+
+(inputs: :mod:`sfpnet_jax.deploy.host`). The point labels are
+``argmax(softmax(logits)[point_voxel])``, exactly what :class:`~sfpnet_jax.train.evaluator.Evaluator`
+computes for one vote; padding points get label 0.
+
+The engine's convolutions are lowered per platform (:data:`DEFAULT_IMPL`): the ``scan`` form on
+CPU (faster there), the ``flat`` form (gather, batched matmul, scatter-add: no loops) on CUDA,
+both in one program (``lax.platform_dependent``); ``impl=`` overrides.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime
+import json
+import pathlib
+import os
+import platform
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, default_capacities, input_names,
+                                    make_buckets)
+from sfpnet_jax.deploy.runtime import FORMAT, FORMAT_VERSION, META_FILE
+from sfpnet_jax.errors import UserInputError
+from sfpnet_jax.model.config import SFPNetConfig
+from sfpnet_jax.model.sfpnet import SFPNet, Switches
+from sfpnet_jax.sparse import ops
+from sfpnet_jax.sparse.batch import Level, SparseBatch
+from sfpnet_jax.sparse.ops import Rulebook
+
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "META_FILE", "layout_of", "conv_impl", "inference_fn",
+           "batch_from_inputs", "export_bucket", "export_model", "input_specs"]
+
+
+def layout_of(cfg: SFPNetConfig, tile: int) -> Layout:
+    """The input layout of ``cfg``'s exported program."""
+    return Layout(kernels=tuple(tuple(sorted(k)) for k in cfg.kernels_per_level()), tile=int(tile),
+                  input_c=int(cfg.input_c))
+
+
+_IMPLS = ("flat", "scan", "chunked", "accelerator", "auto")
+
+
+@contextlib.contextmanager
+def conv_impl(impl: str) -> Iterator[None]:
+    """Trace the engine's convolutions with lowering ``impl`` (``flat``: no loops, the export
+    default; ``scan``: the CPU training default; ``chunked``/``accelerator``; ``auto``).
+
+    Convolutions traced with ``impl="auto"`` (the default of the model's layers) read
+    ``$SFPNET_CONV_IMPL`` (:func:`sfpnet_jax.sparse.ops.resolve_impl`), set here while tracing."""
+    if impl not in _IMPLS:
+        raise UserInputError(f"conv lowering must be one of {', '.join(_IMPLS)}, got {impl!r}")
+    env = getattr(ops, "ENV_IMPL", "SFPNET_CONV_IMPL")
+    old = os.environ.get(env)
+    if impl != "auto":
+        os.environ[env] = impl
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(env, None)
+        else:
+            os.environ[env] = old
+
+
+def with_conv_impl(cfg: SFPNetConfig, impl: str) -> SFPNetConfig:
+    """``cfg`` with its ``conv_impl`` field set to ``impl`` where the config has one."""
+    if "conv_impl" in {f.name for f in dataclasses.fields(cfg)}:
+        return cfg.replace(conv_impl=impl)
+    return cfg
+
+
+def batch_from_inputs(layout: Layout, bucket: Bucket, inputs: Sequence) -> SparseBatch:
+    """The one-frame :class:`SparseBatch` that the positional inputs (:func:`host.pack` order)
+    describe, with ``bucket``'s capacities (static)."""
+    feats, xyz, counts = inputs[0], inputs[1], inputs[2]
+    flat = list(inputs[3:-1])
+    levels = []
+    for li, specs in enumerate(layout.kernels):
+        rbs = {}
+        for s in specs:
+            rbs[s] = Rulebook(*flat[:3])
+            flat = flat[3:]
+        down = None
+        if li + 1 < layout.num_levels:
+            down = Rulebook(*flat[:3])
+            flat = flat[3:]
+        cap = bucket.voxels[li]
+        valid = jnp.arange(cap, dtype=jnp.int32) < counts[li]
+        levels.append(Level(coords=jnp.zeros((cap, 4), jnp.int32), valid=valid,
+                            sample_id=jnp.where(valid, 0, 1).astype(jnp.int32), rulebooks=rbs,
+                            down=down))
+    return SparseBatch(feats=feats, labels=None, levels=tuple(levels), xyz=xyz,
+                       point_voxel=inputs[-1], num_frames=1)
+
+
+def inference_fn(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket
+                 ) -> Callable[..., tuple[jax.Array, jax.Array]]:
+    """Eval-mode inference of ``bucket``'s inputs with ``variables`` closed over (constants):
+    ``(*inputs) -> (voxel logits [V0, K] float32, point labels [P] int32)``."""
+    model = SFPNet(cfg)
+    variables = {k: jax.tree_util.tree_map(jnp.asarray, v) for k, v in variables.items()
+                 if k in ("params", "batch_stats")}
+    switches = Switches.full(cfg.focal_level)
+
+    def infer(*inputs):
+        batch = batch_from_inputs(layout, bucket, inputs)
+        logits = model.apply(variables, batch, switches, train=False)
+        probs = jax.nn.softmax(logits.astype(jnp.float32), -1)
+        # as the evaluator: padding points index the row past the end (probability 0)
+        point_probs = jnp.take(probs, batch.point_voxel, axis=0, mode="fill", fill_value=0.0)
+        return logits, jnp.argmax(point_probs, -1).astype(jnp.int32)
+
+    return infer
+
+
+def input_specs(layout: Layout, bucket: Bucket) -> list[jax.ShapeDtypeStruct]:
+    """Shapes and dtypes of ``bucket``'s positional inputs."""
+    i32, f32 = jnp.int32, jnp.float32
+    specs = [jax.ShapeDtypeStruct((bucket.voxels[0], layout.input_c), f32),
+             jax.ShapeDtypeStruct((bucket.voxels[0], 3), f32),
+             jax.ShapeDtypeStruct((layout.num_levels,), i32)]
+    for t in bucket.tiles:
+        specs += [jax.ShapeDtypeStruct((t, layout.tile), i32),
+                  jax.ShapeDtypeStruct((t, layout.tile), i32), jax.ShapeDtypeStruct((t,), i32)]
+    return specs + [jax.ShapeDtypeStruct((bucket.points,), i32)]
+
+
+DEFAULT_IMPL = {"cpu": "scan", "cuda": "flat"}
+"""Lowering per platform: ``scan`` on CPU (measured 3.9x faster than ``flat`` for the exported
+program on the 2-core CPU, docs/deploy.md), ``flat`` (no loops) on CUDA."""
+
+
+def _program(cfg, variables, layout, bucket, platforms: Sequence[str], impls: Mapping[str, str]):
+    def branch(p: str):
+        fn = inference_fn(with_conv_impl(cfg, impls[p]), variables, layout, bucket)
+
+        def run(*inputs):
+            with conv_impl(impls[p]):          # tracing happens inside this call
+                return fn(*inputs)
+        return run
+
+    if len({impls[p] for p in platforms}) == 1:
+        return jax.jit(branch(platforms[0]))
+    branches = {p: branch(p) for p in platforms}
+    return jax.jit(lambda *inputs: jax.lax.platform_dependent(*inputs, **branches))
+
+
+def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
+                  *, platforms: Sequence[str] = ("cpu", "cuda"),
+                  impl: str | Mapping[str, str] | None = None) -> tuple[bytes, tuple[str, ...]]:
+    """``(serialized jax.export program, platforms it holds)`` for one bucket.
+
+    ``impl``: the conv lowering, one for all platforms or per platform (default
+    :data:`DEFAULT_IMPL`; with different lowerings the program picks its branch by platform,
+    ``lax.platform_dependent``). Lowering for every platform of ``platforms`` is tried; where
+    that fails (no CUDA lowering available) the program holds ``cpu`` only."""
+    platforms = tuple(platforms)
+    impl = DEFAULT_IMPL if impl is None else impl
+    impls = {p: impl for p in platforms} if isinstance(impl, str) else {p: impl.get(p, "flat") for p in platforms}
+    bad = sorted({v for v in impls.values() if v not in _IMPLS})
+    if bad:
+        raise UserInputError(f"conv lowering must be one of {', '.join(_IMPLS)}, got {bad[0]!r}")
+    specs = input_specs(layout, bucket)
+    try:
+        exp = jax.export.export(_program(cfg, variables, layout, bucket, platforms, impls),
+                                platforms=platforms)(*specs)
+    except Exception:  # noqa: BLE001  (a platform's lowering is unavailable here)
+        if platforms == ("cpu",):
+            raise
+        exp = jax.export.export(_program(cfg, variables, layout, bucket, ("cpu",), impls),
+                                platforms=("cpu",))(*specs)
+    return bytes(exp.serialize()), tuple(exp.platforms)
+
+
+def _versions() -> dict:
+    import flax  # noqa: PLC0415  (export side only)
+    import jaxlib  # noqa: PLC0415
+
+    try:
+        from importlib.metadata import version
+        pkg = version("sfpnet-jax")
+    except Exception:  # noqa: BLE001
+        pkg = "unknown"
+    return {"sfpnet_jax": pkg, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+            "flax": flax.__version__, "numpy": np.__version__, "python": platform.python_version()}
+
+
+def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[str, Any], *,
+                 scanned: Sequence[Prepared], voxel_size: float,
+                 point_range: Sequence[float] | None, class_names: Sequence[str],
+                 tile: int, capacities: Sequence[int] | None = None,
+                 platforms: Sequence[str] = ("cpu", "cuda"),
+                 impl: str | Mapping[str, str] | None = None, ignore_label: int = 255, label_maps: Mapping[str, Any] | None = None,
+                 source: str = "", dataset: str = "", scan_note: str = "",
+                 model_config: Mapping[str, Any] | None = None, log=print) -> dict:
+    """Export ``variables`` to ``out``: ``bucket_<i>.jaxexport`` per bucket and ``meta.json``.
+
+    ``scanned``: host tables of frames that size the buckets (:func:`host.make_buckets`);
+    ``capacities``: level-0 capacities (default: :func:`host.default_capacities` of the scan).
+    Returns the meta dict written."""
+    if len(class_names) != cfg.classes:
+        raise UserInputError(f"{len(class_names)} class names for a model with {cfg.classes} classes")
+    layout = layout_of(cfg, tile)
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rule = "given by --capacities"
+    if not capacities:
+        capacities = default_capacities([p.voxels[0] for p in scanned])
+        rule = ("level-0 capacities: the median and 1.15x the maximum of the scanned frames' "
+                "voxel counts, rounded up to 256 (merged when within 20%)")
+    buckets = make_buckets(scanned, capacities, layout)
+    entries = []
+    for i, b in enumerate(buckets):
+        data, plats = export_bucket(cfg, variables, layout, b, platforms=platforms, impl=impl)
+        name = f"bucket_{i}.jaxexport"
+        (out / name).write_bytes(data)
+        entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data)})
+        log(f"exported bucket {b.name}: {b.voxels[0]} voxels, {b.points} points -> {out / name} "
+            f"({len(data) / 2**20:.1f} MiB, platforms {', '.join(plats)})")
+    meta = {
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "dataset": dataset, "class_names": list(class_names), "ignore_label": int(ignore_label),
+        "label_maps": dict(label_maps or {}), "voxel_size": float(voxel_size),
+        "point_range": [float(x) for x in point_range] if point_range else None,
+        "input_channels": int(cfg.input_c), "num_classes": int(cfg.classes),
+        "layout": layout.to_json(), "input_names": input_names(layout),
+        "conv_impl": impl if isinstance(impl, str) else dict(impl or DEFAULT_IMPL),
+        "buckets": entries,
+        "bucket_rule": {"capacities": rule,
+                        "other_dimensions": "coarser levels' voxels, each rulebook's tiles and the "
+                        "points: the capacity times the largest per-voxel ratio among the scanned "
+                        "frames of at least half the capacity (+5% on tiles)",
+                        "matching": "a frame runs in the smallest bucket that holds all its "
+                        "dimensions; one that fits none is an error (never truncated)",
+                        "scan": scan_note, "scanned_frames": len(scanned),
+                        "scanned_level0_voxels": {
+                            "min": int(min(p.voxels[0] for p in scanned)),
+                            "median": float(np.median([p.voxels[0] for p in scanned])),
+                            "max": int(max(p.voxels[0] for p in scanned))}},
+        "outputs": ["voxel_logits [V0, K] float32", "point_labels [P] int32"],
+        "model_config": dict(model_config or dataclasses.asdict(cfg)),
+        "source": source, "versions": _versions(),
+    }
+    (out / META_FILE).write_text(json.dumps(meta, indent=1))
+    return meta
+

@@ -1,0 +1,179 @@
+"""The deployment runtime: segment LiDAR frames with an exported SFPNet.
+
+    seg = Segmenter.load("export/")            # meta.json + one jax.export program per bucket
+    labels = seg.segment(points)               # points [P, 3 + F] -> labels [P] int32
+    labels, probs = seg.segment(points, return_probs=True)
+    for labels in seg.segment_stream(frames):  # host work of frame i+1 overlaps frame i
+        ...
+
+Needs NumPy, JAX and the library's host code only (:mod:`sfpnet_jax.deploy.host`): neither
+Flax, nor the model, nor the config system (ml_collections), nor orbax is imported.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import pathlib
+import time
+from typing import Any, Iterable, Iterator, Sequence
+
+import jax
+import numpy as np
+
+from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, choose_bucket, pack, prepare)
+from sfpnet_jax.errors import UserInputError
+
+FORMAT = "sfpnet-jax-export"
+FORMAT_VERSION = 1
+META_FILE = "meta.json"
+_REQUIRED = ("format", "format_version", "class_names", "voxel_size", "point_range",
+             "input_channels", "layout", "buckets")
+
+__all__ = ["ExportError", "Segmenter", "FORMAT", "FORMAT_VERSION", "META_FILE"]
+
+
+class ExportError(UserInputError):
+    """An export folder that cannot be loaded (missing, truncated, another format version)."""
+
+
+def _read_meta(root: pathlib.Path) -> dict:
+    if not root.is_dir():
+        raise ExportError(f"{root}: no such export folder")
+    path = root / META_FILE
+    if not path.is_file():
+        raise ExportError(f"{path}: missing (not an export folder; write one with "
+                          "python -m experiments.export)")
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ExportError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ExportError(f"{path}: not an SFPNet export (format {meta.get('format') if isinstance(meta, dict) else None!r}, "
+                          f"expected {FORMAT!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ExportError(f"{path}: format version {meta.get('format_version')!r}, this runtime reads "
+                          f"version {FORMAT_VERSION}; re-export the model with this package")
+    missing = [k for k in _REQUIRED if k not in meta]
+    if missing:
+        raise ExportError(f"{path}: missing field(s) {', '.join(missing)}")
+    return meta
+
+
+class Segmenter:
+    """An exported SFPNet, ready to segment frames (see the module doc)."""
+
+    def __init__(self, root: pathlib.Path, meta: dict, programs: dict[str, Any]):
+        self.root = root
+        self.meta = meta
+        self.layout = Layout.from_json(meta["layout"])
+        self.buckets = [Bucket.from_json(b) for b in meta["buckets"]]
+        self.class_names: tuple[str, ...] = tuple(meta["class_names"])
+        self.voxel_size = float(meta["voxel_size"])
+        self.point_range = tuple(meta["point_range"]) if meta["point_range"] else None
+        self.input_channels = int(meta["input_channels"])
+        self._exported = programs
+        self._calls = {name: jax.jit(exp.call) for name, exp in programs.items()}
+        self.load_seconds = 0.0
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path) -> "Segmenter":
+        """Read ``meta.json`` and deserialize every bucket's program (:class:`ExportError`
+        naming the file when anything is missing, truncated or of another version)."""
+        t0 = time.perf_counter()
+        root = pathlib.Path(path)
+        meta = _read_meta(root)
+        backend = jax.default_backend()
+        programs = {}
+        for entry in meta["buckets"]:
+            file = root / str(entry.get("file", ""))
+            if not file.is_file():
+                raise ExportError(f"{file}: missing (listed in {root / META_FILE})")
+            data = file.read_bytes()
+            if "bytes" in entry and len(data) != int(entry["bytes"]):
+                raise ExportError(f"{file}: {len(data)} bytes, {root / META_FILE} says "
+                                  f"{entry['bytes']} (truncated or replaced)")
+            try:
+                exp = jax.export.deserialize(bytearray(data))
+            except Exception as e:  # noqa: BLE001  (flatbuffer / MLIR errors of a corrupt file)
+                raise ExportError(f"{file}: not a readable jax.export program "
+                                  f"({type(e).__name__}: {str(e)[:200]})") from None
+            plats = [p.lower() for p in exp.platforms]
+            if backend not in plats:
+                raise ExportError(f"{file}: exported for {', '.join(plats)}, this process runs "
+                                  f"on {backend}")
+            programs[str(entry["name"])] = exp
+        if not programs:
+            raise ExportError(f"{root / META_FILE}: lists no buckets")
+        seg = cls(root, meta, programs)
+        seg.load_seconds = time.perf_counter() - t0
+        return seg
+
+    # ------------------------------------------------------------------------------------------
+
+    def prepare(self, points: np.ndarray, name: str = "frame") -> tuple[Prepared, Bucket, list[np.ndarray]]:
+        """Host work of one frame: voxelize, tables, the bucket and its padded inputs."""
+        prep = prepare(points, self.layout, voxel_size=self.voxel_size,
+                       point_range=self.point_range, where=name)
+        bucket = choose_bucket(prep, self.buckets, self.layout)
+        return prep, bucket, pack(prep, bucket, self.layout)
+
+    def run(self, bucket: Bucket, inputs: Sequence[np.ndarray]) -> tuple[jax.Array, jax.Array]:
+        """Dispatch the program of ``bucket`` (asynchronously): ``(voxel logits, point labels)``."""
+        return self._calls[bucket.name](*inputs)
+
+    def _finish(self, prep: Prepared, outputs, return_probs: bool):
+        logits, labels = outputs
+        labels = np.asarray(labels)[:prep.num_points]
+        if not return_probs:
+            return labels
+        z = np.asarray(logits)[:prep.voxels[0]].astype(np.float32)
+        z = np.exp(z - z.max(-1, keepdims=True))
+        probs = z / z.sum(-1, keepdims=True)
+        return labels, probs[prep.point_voxel]
+
+    def segment(self, points: np.ndarray, *, return_probs: bool = False, name: str = "frame"):
+        """``labels [P]`` int32 of ``points [P, input_channels]`` (xyz first); with
+        ``return_probs`` also the per-point class probabilities ``[P, K]``."""
+        prep, bucket, inputs = self.prepare(points, name)
+        return self._finish(prep, self.run(bucket, inputs), return_probs)
+
+    def segment_stream(self, frames: Iterable, *, return_probs: bool = False,
+                       prefetch: int = 1) -> Iterator:
+        """Segment ``frames`` (arrays, or ``(name, array)`` pairs) in order, preparing the
+        next ``prefetch`` frames on a host thread while the current one runs."""
+        it = iter(frames)
+
+        def named(i, item):
+            if isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str):
+                return item
+            return f"frame {i}", item
+
+        with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+            pending: list = []
+            index = 0
+
+            def submit() -> bool:
+                nonlocal index
+                try:
+                    item = next(it)
+                except StopIteration:
+                    return False
+                name, pts = named(index, item)
+                index += 1
+                pending.append(pool.submit(self.prepare, pts, name))
+                return True
+
+            for _ in range(1 + max(0, int(prefetch))):
+                if not submit():
+                    break
+            while pending:
+                prep, bucket, inputs = pending.pop(0).result()
+                outputs = self.run(bucket, inputs)
+                submit()               # the next frame's host work overlaps this frame's run
+                yield self._finish(prep, outputs, return_probs)
+
+    def __repr__(self) -> str:
+        caps = ", ".join(str(b.voxels[0]) for b in self.buckets)
+        return (f"Segmenter({self.root}, {len(self.class_names)} classes, voxel {self.voxel_size} m, "
+                f"buckets of {caps} voxels)")
