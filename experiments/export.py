@@ -1,0 +1,106 @@
+"""Export a trained SFPNet for deployment: one ``jax.export`` program per capacity bucket and a
+``meta.json``, loaded by ``sfpnet_jax.deploy.Segmenter`` without the model code.
+
+    python -m experiments.export --workdir=W | --checkpoint=DIR | --official=FILE.pth
+           [--dataset=NAME --data_root=DIR] --out=DIR [--format=jax] [--capacities=N1,N2]
+           [--scan_split=train --scan_frames=64] [--platforms=cpu,cuda]
+
+The buckets are sized from a scan of ``--scan_frames`` frames of ``--scan_split`` (see
+docs/deploy.md, "The bucket rule"); ``--capacities`` gives the level-0 voxel capacities
+instead of the scan's quantiles. ``--tta`` other than 1 and ``--format=onnx`` are rejected (see
+docs/deploy.md).
+"""
+
+from __future__ import annotations
+
+from absl import flags
+
+from experiments import common
+from sfpnet_jax.errors import UserInputError
+
+FORMATS = ("jax", "onnx")
+
+
+def define_flags(fv: flags.FlagValues) -> None:
+    common.define_model_source_flags(fv)
+    flags.DEFINE_string("out", None, "output folder", required=True, flag_values=fv)
+    flags.DEFINE_list("format", ["jax"], "jax (jax.export programs); onnx is not supported yet",
+                      flag_values=fv)
+    flags.DEFINE_list("capacities", [], "level-0 voxel capacities of the buckets (default: from "
+                      "the scan)", flag_values=fv)
+    flags.DEFINE_string("scan_split", None, "split scanned to size the buckets (default: the "
+                        "config's training split)", flag_values=fv)
+    flags.DEFINE_integer("scan_frames", 64, "frames scanned (0: all)", flag_values=fv)
+    flags.DEFINE_list("platforms", ["cpu", "cuda"], "platforms to lower for", flag_values=fv)
+    flags.DEFINE_string("conv_impl", None, "conv lowering for every platform (default: scan on "
+                        "CPU, flat on CUDA)", flag_values=fv)
+
+
+def _capacities(values) -> list[int]:
+    try:
+        caps = [int(v) for v in values]
+    except ValueError:
+        raise UserInputError(f"--capacities must be integers, got {','.join(values)}") from None
+    if any(c < 1 for c in caps):
+        raise UserInputError(f"--capacities must be positive, got {','.join(values)}")
+    return caps
+
+
+def check_flags(args) -> list[int]:
+    """Reject what the export does not do (before loading anything); the capacities."""
+    bad = [f for f in args.format if f not in FORMATS]
+    if bad or not args.format:
+        raise UserInputError(f"--format: choose from {', '.join(FORMATS)}, got {','.join(args.format)}")
+    if "onnx" in args.format:
+        raise UserInputError("--format=onnx is not supported: jax2onnx does not convert the "
+                             "program (see docs/deploy.md, ONNX); use --format=jax")
+    if args.tta != 1:
+        raise UserInputError(f"--tta={args.tta}: test-time augmentation is not part of the exported "
+                             "program (each vote is its own random transform and voxelization); "
+                             "use experiments.predict with the checkpoint for TTA")
+    for p in args.platforms:
+        if p not in ("cpu", "cuda", "rocm", "tpu"):
+            raise UserInputError(f"--platforms: unknown platform {p!r} (cpu, cuda, rocm, tpu)")
+    return _capacities(args.capacities)
+
+
+def main(argv=None) -> int:
+    args = common.parse_command_line(argv, define_flags, doc=__doc__,
+                                     default_config=common.dataset_config_name)
+    capacities = check_flags(args)
+    config, model_cfg, variables = common.model_and_config_from_flags(args)
+    from sfpnet_jax.deploy import export as ex, host
+
+    info = common.dataset_info(config)
+    split = args.scan_split or config.get("train_split", "train")
+    dataset = common.make_dataset(config, split)
+    n = len(dataset) if not args.scan_frames else min(len(dataset), args.scan_frames)
+    if n == 0:
+        raise UserInputError(f"split {split!r} has no frames to size the buckets from")
+    layout = ex.layout_of(model_cfg, int(config.tile))
+    point_range = tuple(config.point_range) or None
+    scanned = []
+    for i in range(n):
+        frame = dataset[i]
+        scanned.append(host.prepare(frame.points, layout, voxel_size=float(config.voxel_size),
+                                    point_range=point_range, where=frame.path or frame.frame_id))
+    table = getattr(dataset, "label_table", None)
+    label_maps = {}
+    if table is not None:
+        label_maps = {"learning_map": {str(k): v for k, v in table.learning_map.items()},
+                      "learning_map_inv": {str(k): v for k, v in table.learning_map_inv.items()}}
+    source = args.official or args.checkpoint or args.workdir
+    meta = ex.export_model(
+        args.out, model_cfg, variables, scanned=scanned, voxel_size=float(config.voxel_size),
+        point_range=point_range, class_names=info.class_names, tile=int(config.tile),
+        capacities=capacities or None, platforms=args.platforms, impl=args.conv_impl,
+        ignore_label=info.ignore_label, label_maps=label_maps, source=str(source),
+        dataset=config.dataset, scan_note=f"{n} frames of split {split!r}")
+    print(f"wrote {len(meta['buckets'])} bucket(s) and meta.json under {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    from sfpnet_jax.cli import app_run
+
+    app_run(main)
