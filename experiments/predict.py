@@ -2,6 +2,10 @@
 
     python -m experiments.predict --workdir=W [--checkpoint=PATH | --official=FILE.pth]
            --dataset=NAME --data_root=DIR --split=test --out DIR [--tta=4]
+    python -m experiments.predict --exported=DIR [--dataset=NAME] --data_root=DIR --split=test --out DIR
+
+``--exported``: an export folder (``experiments.export``) run by ``sfpnet_jax.deploy.Segmenter``
+(no model code, no checkpoint; the same files; TTA is not supported there).
 
 * SemanticKITTI / S.MID / synthetic: ``OUT/sequences/NN/predictions/XXXXXX.label`` (uint32 raw
   ids through the inverse learning map).
@@ -34,10 +38,71 @@ def define_flags(fv: flags.FlagValues) -> None:
     common.define_model_source_flags(fv)
     flags.DEFINE_string("split", "test", "the split to predict", flag_values=fv)
     flags.DEFINE_string("out", None, "output folder", required=True, flag_values=fv)
+    flags.DEFINE_string("exported", None, "an export folder (experiments.export) to predict with, "
+                        "instead of --workdir/--checkpoint/--official", flag_values=fv)
+
+
+def _default_config(fv: flags.FlagValues) -> str:
+    """``--exported`` without ``--dataset``: the dataset its meta.json names."""
+    if fv.exported and not fv.dataset:
+        try:
+            name = json.loads((pathlib.Path(fv.exported) / "meta.json").read_text()).get("dataset")
+        except (OSError, ValueError):
+            name = None              # Segmenter.load reports the folder's problem
+        if name:
+            return common.config_file(name)
+    return common.dataset_config_name(fv)
+
+
+def predict_exported(args) -> int:
+    """The benchmark files of ``--exported=DIR`` (frames in order, host work overlapped)."""
+    from sfpnet_jax.deploy import Segmenter
+    from sfpnet_jax.errors import UserInputError
+
+    given = [f"--{k}" for k in ("workdir", "checkpoint", "official") if getattr(args, k)]
+    if given:
+        raise UserInputError(f"--exported takes the model from the export folder; drop {', '.join(given)}")
+    if args.tta != 1:
+        raise UserInputError(f"--tta={args.tta}: an exported model predicts one vote (see docs/deploy.md)")
+    config = common.experiment_config(args)
+    seg = Segmenter.load(args.exported)
+    info = common.dataset_info(config)
+    if len(seg.class_names) != info.num_classes or seg.input_channels != info.num_input_channels:
+        raise UserInputError(f"{args.exported}: exported for {len(seg.class_names)} classes and "
+                             f"{seg.input_channels} input channels, dataset {config.dataset} has "
+                             f"{info.num_classes} and {info.num_input_channels}")
+    dataset = common.make_dataset(config, args.split)
+    n = len(dataset) if not args.max_frames else min(len(dataset), args.max_frames)
+    out = pathlib.Path(args.out)
+    ids = [dataset.frame_ids[i] for i in range(n)]
+
+    def frames():
+        for i in range(n):
+            frame = dataset[i]
+            yield frame.path or frame.frame_id, frame.points
+
+    for frame_id, labels in zip(ids, seg.segment_stream(frames())):
+        if config.dataset == "nuscenes":
+            write_nuscenes(out, args.split, frame_id, labels)
+        else:
+            dataset.write_prediction(str(out), frame_id, labels)
+    if config.dataset == "nuscenes":
+        write_nuscenes_meta(out, args.split)
+    print(f"wrote predictions for {n} frames under {out} (exported model {args.exported})")
+    return 0
+
+
+def write_nuscenes_meta(out: pathlib.Path, split: str) -> None:
+    meta = {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False,
+                     "use_map": False, "use_external": False}}
+    (out / split).mkdir(parents=True, exist_ok=True)
+    (out / split / "submission.json").write_text(json.dumps(meta, indent=1))
 
 
 def main(argv=None) -> int:
-    args = common.parse_command_line(argv, define_flags, doc=__doc__, default_config=common.dataset_config_name)
+    args = common.parse_command_line(argv, define_flags, doc=__doc__, default_config=_default_config)
+    if args.exported:
+        return predict_exported(args)
     config, model_cfg, variables = common.model_and_config_from_flags(args)
     dataset = common.make_dataset(config, args.split)
     out = pathlib.Path(args.out)
