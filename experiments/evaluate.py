@@ -16,6 +16,7 @@ import pathlib
 from absl import flags
 
 from experiments import common
+from sfpnet_jax.data import SkipLog
 from sfpnet_jax.train.evaluator import evaluate
 from sfpnet_jax.train.metrics import metrics_to_json
 
@@ -36,9 +37,11 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.workdir or ".") / f"eval_{split}_tta{args.tta}.json"
     payload = metrics_to_json(result, dataset.info.class_names)
     payload.update({"split": split, "votes": args.tta, "frames": result["frames"],
-                    "confusion": result["confusion"].tolist(), "dataset": config.dataset})
+                    "confusion": result["confusion"].tolist(), "dataset": config.dataset,
+                    "skipped_frames": [{"path": p, "reason": r} for p, r in result["skipped_frames"]]})
     out.write_text(json.dumps(payload, indent=1))
     print(f"wrote {out}")
+    print(SkipLog(result["skipped_frames"]).summary())
     return 0
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from absl import flags
 
 from sfpnet_jax.cli import parse_command
-from sfpnet_jax.data import DATASET_NAMES, count_voxels, get_dataset
+from sfpnet_jax.data import DATASET_NAMES, BadFrame, SkipLog, count_voxels, get_dataset
 from sfpnet_jax.data.render import render_bev
 
 
@@ -63,14 +63,19 @@ def inspect(ds, voxel_size: float, max_frames: int = 500, out=None) -> dict:
     n_ignore = 0
     pts, vox = [], []
     labelled_frames = 0
-    nonfinite: list[tuple[str, int, int]] = []   # (frame id, points with NaN/inf, of them in xyz)
+    nonfinite: list[tuple[str, int, int]] = []   # (frame path, points with NaN/inf, of them in xyz)
+    skips = SkipLog.of(ds)
+    read = getattr(ds, "read", ds.__getitem__)      # under the dataset's on_bad_frame policy
     t0 = time.perf_counter()
     for i in idx:
-        f = ds[int(i)]
+        f = read(int(i))
+        if isinstance(f, BadFrame):
+            skips.add_bad(f)
+            continue
         pts.append(f.num_points)
         finite = np.isfinite(f.points).all(axis=1)
         if not finite.all():
-            nonfinite.append((f.frame_id, int((~finite).sum()),
+            nonfinite.append((f.path or f.frame_id, int((~finite).sum()),
                               int((~np.isfinite(f.xyz)).any(axis=1).sum())))
         vox.append(count_voxels(f.xyz[finite], voxel_size))
         if f.labels is not None:
@@ -84,8 +89,10 @@ def inspect(ds, voxel_size: float, max_frames: int = 500, out=None) -> dict:
       f"input channels {info.num_input_channels} (xyz{''.join('+' + c for c in info.feature_names)})")
     p(f"frames: {n}" + (f"  (statistics over {len(idx)} evenly spaced frames; --max_frames=0 for all)"
                        if len(idx) < n else ""))
-    if getattr(ds, "skipped", None):
-        p(f"skipped bad frames: {len(ds.skipped)}; first: {ds.skipped[0][0]}: {ds.skipped[0][1]}")
+    p(skips.summary())
+    if not pts:
+        p("no frame reads back")
+        return {"frames": n, "frames_used": 0, "skipped": skips.entries}
     p(f"points per frame:  {_summary(pts)}")
     if nonfinite:
         p(f"NaN/inf points: {sum(n for _, n, _ in nonfinite):,} in {len(nonfinite)} of {len(idx)} frames "
@@ -119,6 +126,7 @@ def inspect(ds, voxel_size: float, max_frames: int = 500, out=None) -> dict:
         "ignored": n_ignore,
         "labelled_points": total,
         "nonfinite": {fid: n for fid, n, _ in nonfinite},
+        "skipped": skips.entries,
     }
 
 

@@ -23,6 +23,7 @@ from absl import flags
 import numpy as np
 
 from experiments import common
+from sfpnet_jax.data import SkipLog
 from sfpnet_jax.train.evaluator import predict_frames
 
 
@@ -107,8 +108,9 @@ def main(argv=None) -> int:
     dataset = common.make_dataset(config, args.split)
     out = pathlib.Path(args.out)
     n = 0
+    skips = SkipLog.of(dataset)      # a frame skipped as bad gets no prediction file
     for i, probs in predict_frames(config, model_cfg, variables, dataset, votes=args.tta,
-                                   max_frames=args.max_frames):
+                                   max_frames=args.max_frames, skips=skips):
         labels = probs.argmax(-1)
         frame_id = dataset.frame_ids[i]
         if config.dataset == "nuscenes":
@@ -122,6 +124,7 @@ def main(argv=None) -> int:
         (out / args.split).mkdir(parents=True, exist_ok=True)
         (out / args.split / "submission.json").write_text(json.dumps(meta, indent=1))
     print(f"wrote predictions for {n} frames under {out}")
+    print(skips.summary())
     return 0
 
 

@@ -23,6 +23,7 @@ import jax
 from absl import flags
 
 from experiments import common
+from sfpnet_jax.data import SkipLog
 from sfpnet_jax.train import summary
 from sfpnet_jax.train.loop import NonFiniteLoss, TrainResult, train_and_evaluate
 from sfpnet_jax.train.validate import validate_config
@@ -39,6 +40,7 @@ def print_summary(result: TrainResult, workdir: str | pathlib.Path) -> None:
              "final val mIoU": f"{100 * val_miou:.1f}",
              "best val mIoU (this run)": f"{100 * best['miou']:.1f} (step {best.get('step', '-')})",
              "compiled shapes": result.compiled_shapes,
+             "bad frames": SkipLog(result.skipped_frames).summary(),
              "workdir": str(workdir)}, title="Training summary")
 
 

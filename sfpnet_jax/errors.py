@@ -13,3 +13,8 @@ from __future__ import annotations
 
 class UserInputError(ValueError):
     """Bad input (data, files, arguments); the message says what and where."""
+
+
+class ConfigError(UserInputError):
+    """A config field holds a value that cannot run (re-exported by
+    :mod:`sfpnet_jax.train.validate`)."""

@@ -88,4 +88,5 @@ def test_inspect_reports_nonfinite_points(tmp_path, capsys):
     assert inspect_data.main(["--data_root", str(root), "--split", "train", "--voxel_size", "0.1"]) == 0
     out = capsys.readouterr().out
     assert "NaN/inf points: 4 in 1 of 2 frames" in out, out
-    assert "seq00/000001: 4 points (3 in xyz)" in out
+    assert f"{scan}: 4 points (3 in xyz)" in out        # the frame's file
+    assert "skipped 0 bad frames" in out

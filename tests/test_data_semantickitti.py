@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from sfpnet_jax.data import DatasetError, SemanticKITTI, get_dataset
+from sfpnet_jax.data import BadFrame, DatasetError, SemanticKITTI, get_dataset
 from sfpnet_jax.data.semantickitti import SEMANTICKITTI_CLASSES, SEMANTICKITTI_TABLE
 
 C = {n: i for i, n in enumerate(SEMANTICKITTI_CLASSES)}
@@ -175,19 +175,21 @@ def test_skip_policy(tmp_path):
     write_scan(root, "08", "000000", good, np.full(4, 40))
     write_scan(root, "08", "000001", good, np.full(3, 40))  # length mismatch -> dropped at init
     write_scan(root, "08", "000002", np.zeros((0, 4)), np.zeros(0))  # empty -> dropped at init
-    write_scan(root, "08", "000003", good, np.full(4, 7))  # unknown id -> replaced on read
+    write_scan(root, "08", "000003", good, np.full(4, 7))  # unknown id -> a BadFrame on read
     write_scan(root, "08", "000004", good * 2, np.full(4, 50))
     with pytest.warns(UserWarning, match="skipped 2 bad frame"):
         ds = SemanticKITTI(root, "val", on_bad_frame="skip")
     assert ds.frame_ids == ["seq08/000000", "seq08/000003", "seq08/000004"]
     assert [os.path.basename(p) for p, _ in ds.skipped] == ["000001.label", "000002.bin"]
-    f = ds[1]  # bad on read -> next good frame
-    assert f.frame_id == "seq08/000004"
-    assert len(ds.skipped) == 3 and "unknown raw label id" in ds.skipped[2][1]
-    assert ds[1].frame_id == "seq08/000004" and len(ds.skipped) == 3  # counted once
+    bad = ds.read(1)  # bad on read: its own index and file, never the next frame
+    assert isinstance(bad, BadFrame) and bad.index == 1 and bad.path.endswith("000003.bin")
+    assert "unknown raw label id" in bad.reason
+    assert ds.read(2).frame_id == "seq08/000004" and len(ds.skipped) == 2
+    with pytest.raises(DatasetError, match="unknown raw label id"):
+        ds[1]  # indexing is always frame i or its error
     with pytest.raises(DatasetError):
-        SemanticKITTI(root, "val")[1]  # default policy raises
-    with pytest.raises(ValueError):
+        SemanticKITTI(root, "val").read(1)  # default policy raises
+    with pytest.raises(DatasetError, match="on_bad_frame='ignore'"):
         SemanticKITTI(root, "val", on_bad_frame="ignore")
 
 

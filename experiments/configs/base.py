@@ -27,7 +27,9 @@ def get_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.dataset = "synthetic"
     c.data_root = ""                     # empty: the dataset's default (synthetic: generated cache)
-    c.dataset_kwargs = ml_collections.ConfigDict()
+    # the reader's keyword arguments; on_bad_frame: 'raise' (a bad frame stops the command with
+    # its file named) or 'skip' (left out, counted and listed at the end of every command)
+    c.dataset_kwargs = ml_collections.ConfigDict(dict(on_bad_frame="raise"))
     c.train_split = "train"
     c.val_split = "val"
     c.voxel_size = 0.1

@@ -11,12 +11,15 @@ from __future__ import annotations
 from .base import (
     IGNORE_LABEL,
     LIDAR_KINDS,
+    ON_BAD_FRAME,
+    BadFrame,
     DatasetError,
     DatasetInfo,
     Frame,
     LabelEntry,
     LabelTable,
     LidarDataset,
+    SkipLog,
     count_voxels,
 )
 from .nuscenes import NUSCENES_INFO, NuScenes
@@ -53,7 +56,7 @@ def canonical_name(name: str) -> str:
     key = name.lower()
     key = _ALIASES.get(key, key)
     if key not in _REGISTRY:
-        raise ValueError(f"unknown dataset {name!r}; choose from {DATASET_NAMES}")
+        raise DatasetError(f"unknown dataset {name!r}; choose from {', '.join(DATASET_NAMES)}")
     return key
 
 
@@ -71,7 +74,7 @@ def get_dataset(name: str, data_root: str | None, split: str = "train", **kw) ->
     if key == "synthetic":
         return SyntheticDataset(root=data_root, split=split, **kw)
     if not data_root:
-        raise ValueError(f"dataset {key!r} needs a data_root")
+        raise DatasetError(f"dataset {key!r} needs a data_root")
     return _REGISTRY[key](data_root, split=split, **kw)
 
 
@@ -96,6 +99,8 @@ __all__ = [
     "DATASET_NAMES",
     "IGNORE_LABEL",
     "LIDAR_KINDS",
+    "ON_BAD_FRAME",
+    "BadFrame",
     "DatasetError",
     "DatasetInfo",
     "Frame",
@@ -110,6 +115,7 @@ __all__ = [
     "SEMANTICKITTI_TABLE",
     "SYNTHETIC_TABLE",
     "SemanticKITTI",
+    "SkipLog",
     "SyntheticDataset",
     "canonical_name",
     "count_voxels",

@@ -18,6 +18,8 @@ Conventions
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import os
 import warnings
 from typing import Iterator, Mapping, Sequence
@@ -265,6 +267,76 @@ class Frame:
 ON_BAD_FRAME = ("raise", "skip")
 
 
+def check_on_bad_frame(value: str, where: str = "on_bad_frame") -> str:
+    """``value`` if it is one of :data:`ON_BAD_FRAME`, else a :class:`DatasetError` naming ``where``."""
+    if value not in ON_BAD_FRAME:
+        raise DatasetError(f"{where}={value!r}: expected one of {', '.join(map(repr, ON_BAD_FRAME))}")
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class BadFrame:
+    """What :meth:`LidarDataset.read` returns for a frame that does not read back under
+    ``on_bad_frame='skip'``: the frame's index, its file and why. Small and picklable, so a
+    grain worker process can hand it to the parent, which counts it (:class:`SkipLog`)."""
+
+    index: int
+    path: str
+    reason: str
+
+
+class SkipLog:
+    """The frames a command skipped, each counted once (by path), in the order first seen.
+
+    Seeded with the frames a dataset dropped when it was indexed (``dataset.skipped``: the
+    cheap size checks, run in the parent), then fed by the input pipeline with the
+    :class:`BadFrame` s that the worker processes met on reading. ``summary()`` is the line
+    every command prints at its end."""
+
+    def __init__(self, initial: Sequence[tuple[str, str]] = ()):
+        self._entries: dict[str, str] = {}
+        for path, reason in initial:
+            self.add(path, reason)
+
+    @classmethod
+    def of(cls, *datasets) -> "SkipLog":
+        """A log seeded with the index-time skips of ``datasets`` (objects without a
+        ``skipped`` list contribute nothing)."""
+        log = cls()
+        for ds in datasets:
+            for path, reason in getattr(ds, "skipped", None) or ():
+                log.add(path, reason)
+        return log
+
+    def add(self, path: str, reason: str) -> None:
+        self._entries.setdefault(str(path), str(reason))
+
+    def add_bad(self, bad: "BadFrame") -> None:
+        self.add(bad.path, bad.reason)
+
+    @property
+    def entries(self) -> list[tuple[str, str]]:
+        """``(path, reason)`` per skipped frame."""
+        return list(self._entries.items())
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __bool__(self) -> bool:
+        return bool(self._entries)
+
+    def summary(self, show: int = 3) -> str:
+        """``'skipped 0 bad frames'`` or ``'skipped N bad frame(s): PATH (reason); ...'``
+        (the first ``show`` by path, reasons cut to one line)."""
+        if not self._entries:
+            return "skipped 0 bad frames"
+        items = [f"{p} ({r.strip().splitlines()[0][:160] if r.strip() else '?'})"
+                 for p, r in list(self._entries.items())[:show]]
+        more = len(self._entries) - len(items)
+        return (f"skipped {len(self._entries)} bad frame(s): " + "; ".join(items)
+                + (f"; and {more} more" if more > 0 else ""))
+
+
 class LidarDataset(Sequence):
     """Random-access sequence of :class:`Frame` (one file read per call).
 
@@ -273,26 +345,26 @@ class LidarDataset(Sequence):
     and, optionally, ``_precheck(item) -> reason | None`` (cheap checks
     from file sizes only).
 
-    Bad frames (``on_bad_frame``):
+    ``dataset[i]`` is always frame ``i`` or a :class:`DatasetError` naming its file: it never
+    returns another frame's data. Bad frames (``on_bad_frame``) apply to :meth:`read`, which
+    the input pipeline uses:
       * ``'raise'`` (default): reading a bad frame raises :class:`DatasetError`.
       * ``'skip'``: at construction, frames failing the cheap size checks
-        (truncated file, label/scan length mismatch, empty file) are dropped;
-        a frame that fails on reading (e.g. unknown raw label id) is replaced
-        by the next good frame (cyclically). Every skipped frame is appended
-        once to ``self.skipped`` as ``(path, reason)``. If every frame is
-        bad, ``DatasetError`` is raised.
+        (truncated file, label/scan length mismatch, empty file) are dropped from the index
+        and listed once in ``self.skipped`` as ``(path, reason)``; a frame that fails on
+        reading (e.g. an unknown raw label id) makes :meth:`read` return a :class:`BadFrame`
+        instead, which the pipeline drops from its batch and reports to the parent
+        (:class:`SkipLog`). If every frame fails the cheap checks, :class:`DatasetError` is
+        raised.
     """
 
     info: DatasetInfo
     split: str
 
     def __init__(self, split: str, on_bad_frame: str = "raise"):
-        if on_bad_frame not in ON_BAD_FRAME:
-            raise ValueError(f"on_bad_frame must be one of {ON_BAD_FRAME}, got {on_bad_frame!r}")
         self.split = split
-        self.on_bad_frame = on_bad_frame
+        self.on_bad_frame = check_on_bad_frame(on_bad_frame, f"{type(self).__name__}: on_bad_frame")
         self.skipped: list[tuple[str, str]] = []
-        self._bad: set[int] = set()
         self._items: list = []
         self.frame_ids: list[str] = []
 
@@ -307,7 +379,35 @@ class LidarDataset(Sequence):
     def _item_path(self, item) -> str:
         return str(item)
 
+    def _item_files(self, item) -> list[str]:
+        """The files frame ``item`` is read from (default: its path and every string of a tuple
+        item that names a file); the :meth:`fingerprint` stats them."""
+        files = [self._item_path(item)]
+        if isinstance(item, tuple):
+            files += [x for x in item if isinstance(x, str) and x not in files and os.path.isfile(x)]
+        return files
+
     # -- shared -----------------------------------------------------------
+    def fingerprint(self) -> str:
+        """A hex digest that changes when the split's data may have changed: the reader, the
+        split, the classes and label table, and every frame's files with their sizes and
+        modification times (stat only, no file is read). Keys caches of what is computed from
+        the whole split (e.g. the class-frequency weights)."""
+        table = getattr(self, "label_table", None)
+        files = []
+        for item in self._items:
+            for path in self._item_files(item):
+                try:
+                    st = os.stat(path)
+                    files.append((path, st.st_size, st.st_mtime_ns))
+                except OSError:
+                    files.append((path, -1, -1))
+        desc = {"reader": f"{type(self).__module__}.{type(self).__qualname__}", "split": self.split,
+                "classes": list(self.info.class_names), "ignore": self.info.ignore_label,
+                "table": table.to_json() if hasattr(table, "to_json") else None,
+                "on_bad_frame": self.on_bad_frame, "files": files}
+        return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
+
     def _finalize_index(self):
         """Apply the skip policy's cheap pre-checks; call after indexing."""
         if len(self._items) != len(self.frame_ids):
@@ -337,27 +437,31 @@ class LidarDataset(Sequence):
     def __len__(self) -> int:
         return len(self._items)
 
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(len(self)))]
+    def _index(self, i) -> int:
         n = len(self)
         i = int(i)
         if i < 0:
             i += n
         if not 0 <= i < n:
             raise IndexError(f"frame index {i} out of range for {n} frames")
+        return i
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        return self._load(self._items[self._index(i)])
+
+    def read(self, i: int) -> "Frame | BadFrame":
+        """Frame ``i`` under the ``on_bad_frame`` policy: with ``'skip'`` a frame that does not
+        read back is a :class:`BadFrame` (its own index, file and reason), never another
+        frame; with ``'raise'`` its :class:`DatasetError`."""
+        i = self._index(i)
         if self.on_bad_frame == "raise":
             return self._load(self._items[i])
-        for k in range(n):
-            j = (i + k) % n
-            if j in self._bad:
-                continue
-            try:
-                return self._load(self._items[j])
-            except DatasetError as e:
-                self._bad.add(j)
-                self.skipped.append((self._item_path(self._items[j]), str(e)))
-        raise DatasetError(f"{type(self).__name__}({self.split}): every frame is bad")
+        try:
+            return self._load(self._items[i])
+        except DatasetError as e:
+            return BadFrame(i, self._item_path(self._items[i]), str(e))
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

@@ -436,6 +436,10 @@ class PandaSet(LidarDataset):
     def _item_path(self, item) -> str:
         return self._lidar_files[item]
 
+    def _item_files(self, item) -> list[str]:
+        semseg = self._semseg_path(item)
+        return [self._item_path(item)] + ([semseg] if semseg else [])
+
     def _semseg_path(self, item) -> str | None:
         seq, stem = item
         return find_frame_file(os.path.join(self.root, seq, "annotations", "semseg"), stem)

@@ -7,25 +7,34 @@ their batches here.
 Everything here is host-side NumPy. A training epoch is a deterministic function of
 ``(seed, epoch)``: the order is a seeded shuffle and each frame's augmentation is seeded by its
 position, so resuming at step s reproduces exactly the batches an uninterrupted run would see.
+The training pipeline (and its worker processes) is built once per run: its elements are the
+global steps, each mapped to its epoch's order, so no epoch waits for new workers.
+
+Bad frames: frames are read with the dataset's ``on_bad_frame`` policy
+(:meth:`~sfpnet_jax.data.base.LidarDataset.read`). Under ``'skip'`` a frame that does not read
+back travels through the workers as a :class:`~sfpnet_jax.data.base.BadFrame`; it is dropped
+from its batch (its slot stays empty padding: no other frame takes its place or its index) and
+the parent records it in the :class:`~sfpnet_jax.data.base.SkipLog` given as ``skips``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterator, Sequence
+from typing import Any, Iterator, NamedTuple, Sequence
 
 import grain
 import numpy as np
 
-from sfpnet_jax.data import Frame
+from sfpnet_jax.data import BadFrame, Frame, SkipLog
+from sfpnet_jax.errors import ConfigError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.sparse.batch import (CapacityPolicy, FrameVoxels, SparseBatch, build_batch,
                                      stack_for_devices)
 from sfpnet_jax.sparse.tables import DEFAULT_TILE
 from sfpnet_jax.sparse.voxelize import Voxels, voxelize
 
-__all__ = ["Augment", "Voxelizer", "Packer", "FrameTransform", "policy_from_config", "packer",
-           "steps_per_epoch", "train_batches", "eval_batches", "single_frame_batch"]
+__all__ = ["Augment", "Voxelizer", "Packer", "FrameTransform", "PackedBatch", "policy_from_config",
+           "packer", "steps_per_epoch", "train_batches", "eval_batches", "single_frame_batch"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,19 +141,94 @@ def _without_labels(b: SparseBatch, ignore: int) -> SparseBatch:
     return dataclasses.replace(b, labels=labels, point_labels=pl)
 
 
+class PolicySource:
+    """The grain source of a dataset: index ``i`` -> ``(i, frame)``, the frame read under the
+    dataset's ``on_bad_frame`` policy (a :class:`BadFrame` when skipped). The index travels
+    with the frame, so a batch knows which dataset frames it holds."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> tuple[int, Frame | BadFrame]:
+        i = int(i)
+        read = getattr(self.dataset, "read", None)
+        return i, (read(i) if read is not None else self.dataset[i])
+
+
 class FrameTransform(grain.transforms.RandomMap):
-    """(index, Frame) -> FrameVoxels with augmentation (grain random map: seeded per element)."""
+    """(index, Frame) -> (index, FrameVoxels) with augmentation (grain random map: seeded per
+    element); a :class:`BadFrame` passes through unchanged."""
 
     def __init__(self, augment: Augment | None, voxelizer: Voxelizer, flip_type: int | None = None):
         self.augment = augment
         self.voxelizer = voxelizer
         self.flip_type = flip_type
 
-    def random_map(self, frame: Frame, rng: np.random.Generator) -> FrameVoxels:
+    def random_map(self, element: tuple[int, Frame | BadFrame], rng: np.random.Generator
+                   ) -> tuple[int, FrameVoxels | BadFrame]:
+        index, frame = element
+        if isinstance(frame, BadFrame):
+            return index, frame
         points = frame.points
         if self.augment is not None:
             points = self.augment(points, rng, self.flip_type)
-        return self.voxelizer(frame, points, rng)
+        return index, self.voxelizer(frame, points, rng)
+
+
+class PackedBatch(NamedTuple):
+    """A pipeline element: the batch, the dataset indices of its frames in packing order, and
+    the frames left out as bad."""
+
+    batch: SparseBatch
+    indices: tuple[int, ...]
+    bad: tuple[BadFrame, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class PackGood:
+    """``[(index, FrameVoxels | BadFrame)]`` -> :class:`PackedBatch` of the good frames only.
+
+    When every frame of a batch is bad, the batch holds one placeholder voxel (zero features,
+    ignored label, no index): the step still runs with the same shapes on every process and
+    nothing reaches the loss or the metrics."""
+
+    packer: Packer
+    channels: int
+
+    def placeholder(self) -> FrameVoxels:
+        ignore = np.full(1, self.packer.ignore_label, np.int32)
+        return FrameVoxels(coords=np.zeros((1, 3), np.int32), feats=np.zeros((1, self.channels), np.float32),
+                           labels=ignore, inverse=np.zeros(1, np.int64) if self.packer.with_points else None,
+                           point_labels=ignore if self.packer.with_points else None, name="<no good frame>")
+
+    def __call__(self, elements: Sequence[tuple[int, Any]]) -> PackedBatch:
+        good = [(i, f) for i, f in elements if not isinstance(f, BadFrame)]
+        bad = tuple(f for _, f in elements if isinstance(f, BadFrame))
+        frames = [f for _, f in good] or [self.placeholder()]
+        return PackedBatch(self.packer(frames), tuple(i for i, _ in good), bad)
+
+
+def _record(packed: PackedBatch, skips: SkipLog | None) -> SparseBatch:
+    if packed.bad and skips is not None:
+        for b in packed.bad:
+            skips.add_bad(b)
+    return packed.batch
+
+
+def _prefetch(ds, workers: int, config, read_ahead: int | None = None):
+    """``ds`` as an iterator, in ``workers`` grain processes. ``read_ahead`` bounds the elements
+    each process computes ahead in its threads (needed for the endless training dataset: grain's
+    default, 500, would compute hundreds of batches nobody has asked for yet)."""
+    options = None if read_ahead is None else grain.ReadOptions(num_threads=read_ahead,
+                                                               prefetch_buffer_size=read_ahead)
+    it = ds.to_iter_dataset(options)
+    if workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
+                                                         per_worker_buffer_size=int(config.prefetch)))
+    return it
 
 
 def policy_from_config(config) -> CapacityPolicy:
@@ -158,7 +242,7 @@ def packer(config, model_cfg: SFPNetConfig, num_devices: int, with_points: bool,
     ``num_devices`` devices."""
     frames = int(config.batch_size if frames is None else frames)
     if frames % num_devices:
-        raise SystemExit(f"error: batch_size={frames} is not divisible by {num_devices} devices")
+        raise ConfigError(f"batch_size={frames} is not divisible by {num_devices} devices")
     return Packer(kernels=tuple(tuple(k) for k in model_cfg.kernels_per_level()), num_devices=num_devices,
                   frames_per_device=frames // num_devices, tile=int(config.tile),
                   policy=policy_from_config(config), ignore_label=ignore_label, with_points=with_points)
@@ -169,9 +253,45 @@ def steps_per_epoch(num_frames: int, batch_size: int) -> int:
     return max(1, num_frames // batch_size)
 
 
+class TrainElement:
+    """Global step -> this shard's :class:`PackedBatch` of that step (the elements of the
+    one-per-run training pipeline; picklable, so each worker holds a copy).
+
+    Step ``s`` is element ``s % spe`` of epoch ``s // spe``'s dataset: a seeded shuffle
+    (``seed * 1000 + epoch``), the augmentation seeded by position (same seed), batches of
+    ``local`` frames; this shard reads batch ``offset * num_shards + shard``. Building an
+    epoch's view is lazy and cheap (no frame is read); each process keeps the last one."""
+
+    def __init__(self, dataset, seed: int, spe: int, local: int, shard: int, num_shards: int,
+                 transform: FrameTransform, pack: PackGood):
+        self.dataset, self.seed, self.spe, self.local = dataset, int(seed), int(spe), int(local)
+        self.shard, self.num_shards = int(shard), int(num_shards)
+        self.transform, self.pack = transform, pack
+        self._epoch: tuple[int, Any] | None = None
+
+    def __getstate__(self) -> dict:
+        return dict(self.__dict__, _epoch=None)
+
+    def epoch_view(self, epoch: int):
+        if self._epoch is None or self._epoch[0] != epoch:
+            s = self.seed * 1000 + epoch
+            view = (grain.MapDataset.source(PolicySource(self.dataset)).shuffle(seed=s)
+                    .random_map(self.transform, seed=s)
+                    .batch(self.local, drop_remainder=True, batch_fn=list))
+            self._epoch = (epoch, view)
+        return self._epoch[1]
+
+    def __call__(self, step: int) -> PackedBatch:
+        epoch, offset = divmod(int(step), self.spe)
+        return self.pack(self.epoch_view(epoch)[offset * self.num_shards + self.shard])
+
+
+_ENDLESS = 2 ** 62
+
+
 def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, start_step: int,
-                  num_workers: int | None = None, *, shard: int = 0, num_shards: int = 1
-                  ) -> Iterator[SparseBatch]:
+                  num_workers: int | None = None, *, shard: int = 0, num_shards: int = 1,
+                  skips: SkipLog | None = None) -> Iterator[SparseBatch]:
     """Endless training batches from global step ``start_step`` on (drop-remainder epochs).
 
     ``num_shards > 1`` (one shard per process): the global batch of ``batch_size`` frames is
@@ -179,61 +299,54 @@ def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, st
     voxelizes and packs only part ``shard``, over its ``num_devices`` devices. The global order
     and each frame's augmentation are the same for every split (a function of
     ``(seed, epoch)`` and the frame's position), so a run over several processes sees exactly
-    the frames of a one-process run, and resumes exactly.
+    the frames of a one-process run, and resumes exactly. One grain pipeline (one set of worker
+    processes) serves every epoch. Frames skipped as bad are left out of their batch and
+    recorded in ``skips``.
     """
     spe = steps_per_epoch(len(dataset), config.batch_size)
     if config.batch_size % num_shards or not 0 <= shard < num_shards:
-        raise SystemExit(f"error: batch_size={config.batch_size} does not split into {num_shards} "
-                         f"process shards (shard {shard})")
+        raise ConfigError(f"batch_size={config.batch_size} does not split into {num_shards} "
+                          f"process shards (shard {shard})")
     local = config.batch_size // num_shards
-    pack = packer(config, model_cfg, num_devices, False, dataset.info.ignore_label, frames=local)
+    pack = PackGood(packer(config, model_cfg, num_devices, False, dataset.info.ignore_label, frames=local),
+                    int(dataset.info.num_input_channels))
     aug = Augment.from_config(config.augment)
     vox = Voxelizer(float(config.voxel_size), True, int(config.voxel_max), tuple(config.point_range))
-    workers = config.num_workers if num_workers is None else num_workers
-    epoch, offset = divmod(start_step, spe)
-    while True:
-        ds = (grain.MapDataset.source(dataset)
-              .shuffle(seed=int(config.seed) * 1000 + epoch)
-              .random_map(FrameTransform(aug, vox), seed=int(config.seed) * 1000 + epoch)
-              .batch(local, drop_remainder=True, batch_fn=list))
-        # element k holds frames [k * local, (k + 1) * local) of the epoch: step s's part of this
-        # shard is element s * num_shards + shard (lazy: only these frames are transformed)
-        ds = ds[shard:spe * num_shards:num_shards][offset:spe].map(pack)
-        it = ds.to_iter_dataset()
-        if workers > 0:
-            it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
-                                                             per_worker_buffer_size=int(config.prefetch)))
-        yield from it
-        epoch, offset = epoch + 1, 0
+    element = TrainElement(dataset, int(config.seed), spe, local, shard, num_shards,
+                           FrameTransform(aug, vox), pack)
+    ds = grain.MapDataset.range(int(start_step), _ENDLESS).map(element)
+    it = _prefetch(ds, config.num_workers if num_workers is None else num_workers, config,
+                   read_ahead=max(2, int(config.prefetch)))
+    for packed in it:
+        yield _record(packed, skips)
 
 
 def eval_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, vote: int = 0,
-                 tta: bool = False, max_frames: int = 0, num_workers: int | None = None
-                 ) -> Iterator[tuple[SparseBatch, list[int]]]:
-    """Evaluation batches with per-point indices; yields (batch, dataset indices of its frames).
+                 tta: bool = False, max_frames: int = 0, num_workers: int | None = None,
+                 skips: SkipLog | None = None) -> Iterator[tuple[SparseBatch, list[int]]]:
+    """Evaluation batches with per-point indices; yields (batch, dataset indices of its frames,
+    in packing order).
 
     Vote 0 without TTA is the plain (un-augmented) frame. With TTA, vote v applies the full
     training transform (random rotation, xy scaling and translation) with the flip fixed to
-    ``v % 4``, as the authors vote.
+    ``v % 4``, as the authors vote. A frame skipped as bad is in no batch and no index list; it
+    is recorded in ``skips``.
     """
     n = len(dataset) if not max_frames else min(len(dataset), max_frames)
-    pack = packer(config, model_cfg, num_devices, True, dataset.info.ignore_label)
+    pack = PackGood(packer(config, model_cfg, num_devices, True, dataset.info.ignore_label),
+                    int(dataset.info.num_input_channels))
     vox = Voxelizer(float(config.voxel_size), False, 0, tuple(config.point_range))
     aug = None
     flip = None
     if tta:
         aug = dataclasses.replace(Augment.from_config(config.augment), flip=True)
         flip = vote % 4
-    src = grain.MapDataset.source(dataset)[:n]
+    src = grain.MapDataset.source(PolicySource(dataset))[:n]
     ds = src.random_map(FrameTransform(aug, vox, flip), seed=int(config.seed) + 7919 * vote)
-    ds = ds.batch(config.batch_size, drop_remainder=False, batch_fn=pack)
-    it = ds.to_iter_dataset()
-    workers = config.num_workers if num_workers is None else num_workers
-    if workers > 0:
-        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
-                                                         per_worker_buffer_size=int(config.prefetch)))
-    for i, batch in enumerate(it):
-        yield batch, list(range(i * config.batch_size, min(n, (i + 1) * config.batch_size)))
+    ds = ds.batch(config.batch_size, drop_remainder=False, batch_fn=list).map(pack)
+    it = _prefetch(ds, config.num_workers if num_workers is None else num_workers, config)
+    for packed in it:
+        yield _record(packed, skips), list(packed.indices)
 
 
 def single_frame_batch(frame: Frame, model_cfg: SFPNetConfig, voxel_size: float, *,

@@ -28,6 +28,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import PartitionSpec as P
 
+from sfpnet_jax.data import SkipLog
 from sfpnet_jax.data.pipeline import eval_batches
 from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.model.config import SFPNetConfig
@@ -131,13 +132,15 @@ class Evaluator:
     def _switches(self, switches):
         return switches if switches is not None else Switches.full(self.model_cfg.focal_level)
 
-    def _groups(self, dataset, votes: int, max_frames: int) -> Iterator[tuple[SparseBatch, list[int], SparseBatch]]:
+    def _groups(self, dataset, votes: int, max_frames: int, skips: SkipLog | None = None
+                ) -> Iterator[tuple[SparseBatch, list[int], SparseBatch]]:
         """``(votes stacked on axis 1 [D, V, ...], dataset indices, vote 0's host batch)``;
-        the votes of a group are re-padded to one shape."""
+        the votes of a group are re-padded to one shape. Frames skipped as bad are in no
+        group (every vote reads the same files) and go to ``skips``."""
         config = self.config
         ndev = data_shards(self.mesh)
         streams = [eval_batches(dataset, config, self.model_cfg, ndev, vote=v, tta=votes > 1,
-                                max_frames=max_frames) for v in range(votes)]
+                                max_frames=max_frames, skips=skips) for v in range(votes)]
         head: list = []
         groups = zip(*streams)
         for _ in range(int(config.shape_warmup_batches)):
@@ -156,8 +159,9 @@ class Evaluator:
             yield stacked, group[0][1], padded[0]
 
     def confusion(self, variables, dataset, *, switches=None, votes: int = 1,
-                  max_frames: int = 0) -> tuple[np.ndarray, int]:
-        """``([K, K] or [E, K, K] int64 per-point confusion matrix, frames)`` over ``dataset``."""
+                  max_frames: int = 0, skips: SkipLog | None = None) -> tuple[np.ndarray, int]:
+        """``([K, K] or [E, K, K] int64 per-point confusion matrix, frames)`` over ``dataset``
+        (frames: those evaluated; a frame skipped as bad is recorded in ``skips``)."""
         k = self.num_classes
         lead = (jax.tree_util.tree_leaves(switches)[0].shape[0],) if self.vmapped else ()
         zeros = lambda: self._place(np.zeros(lead + (k, k), np.int32))
@@ -165,7 +169,7 @@ class Evaluator:
         variables = self._place(variables)        # on device once, not per batch
         total = np.zeros(lead + (k, k), np.int64)
         conf, pending, frames = zeros(), 0, 0
-        for batch, idx, host in self._groups(dataset, votes, max_frames):
+        for batch, idx, host in self._groups(dataset, votes, max_frames, skips):
             if host.point_labels is None:
                 raise UserInputError(f"split {getattr(dataset, 'split', '?')!r} has no labels to evaluate")
             labelled = int(np.count_nonzero(np.asarray(host.point_labels) != self.ignore_label))
@@ -178,13 +182,18 @@ class Evaluator:
         total += fetch(conf)
         return total, frames
 
-    def evaluate(self, variables, dataset, *, switches=None, votes: int = 1, max_frames: int = 0
-                 ) -> dict | list[dict]:
+    def evaluate(self, variables, dataset, *, switches=None, votes: int = 1, max_frames: int = 0,
+                 skips: SkipLog | None = None) -> dict | list[dict]:
         """Per-point metrics (``segmentation_metrics`` + ``table``, ``confusion``, ``frames``,
-        ``seconds``); a list with one dict per entry when ``vmapped``."""
+        ``seconds``, ``skipped_frames``: ``[(path, reason)]`` of this split's frames skipped as
+        bad, also added to ``skips``); a list with one dict per entry when ``vmapped``."""
         t0 = time.perf_counter()
+        local = SkipLog.of(dataset)
         conf, frames = self.confusion(variables, dataset, switches=switches, votes=votes,
-                                      max_frames=max_frames)
+                                      max_frames=max_frames, skips=local)
+        if skips is not None:
+            for path, reason in local.entries:
+                skips.add(path, reason)
         seconds = time.perf_counter() - t0
         info = dataset.info
         title = f"{info.name} {dataset.split}: {frames} frames, {votes} vote(s)"
@@ -192,20 +201,21 @@ class Evaluator:
         def metrics(c: np.ndarray) -> dict:
             m = segmentation_metrics(c)
             m["table"] = format_table(m, info.class_names, title=title)
-            m.update(confusion=c, frames=frames, seconds=seconds)
+            m.update(confusion=c, frames=frames, seconds=seconds, skipped_frames=local.entries)
             return m
 
         return [metrics(c) for c in conf] if self.vmapped else metrics(conf)
 
-    def predict(self, variables, dataset, *, switches=None, votes: int = 1, max_frames: int = 0
-                ) -> Iterator[tuple[int, np.ndarray]]:
+    def predict(self, variables, dataset, *, switches=None, votes: int = 1, max_frames: int = 0,
+                skips: SkipLog | None = None) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(dataset index, per-point class probabilities [(E,) P, K])`` per frame
-        (averaged over the votes)."""
+        (averaged over the votes); a frame skipped as bad yields nothing and is recorded in
+        ``skips``."""
         ndev = data_shards(self.mesh)
         fpd = int(self.config.batch_size) // ndev
         switches = self._place(self._switches(switches))
         variables = self._place(variables)
-        for batch, idx, host in self._groups(dataset, votes, max_frames):
+        for batch, idx, host in self._groups(dataset, votes, max_frames, skips):
             out = self._probs_step(variables, shard_batch(batch, self.mesh), switches)
             probs = np.asarray(multihost_utils.process_allgather(out, tiled=True))   # [D, (E,) P, K]
             psample = np.asarray(host.point_sample)
@@ -217,15 +227,16 @@ class Evaluator:
 
 
 def predict_frames(config, model_cfg: SFPNetConfig, variables, dataset, *, votes: int = 1,
-                   max_frames: int = 0, mesh=None, switches=None, vmapped: bool = False
-                   ) -> Iterator[tuple[int, np.ndarray]]:
+                   max_frames: int = 0, mesh=None, switches=None, vmapped: bool = False,
+                   skips: SkipLog | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """One-shot :meth:`Evaluator.predict` (builds an evaluator; reuse one to avoid recompiles)."""
     yield from Evaluator(config, model_cfg, mesh, vmapped=vmapped).predict(
-        variables, dataset, switches=switches, votes=votes, max_frames=max_frames)
+        variables, dataset, switches=switches, votes=votes, max_frames=max_frames, skips=skips)
 
 
 def evaluate(config, model_cfg: SFPNetConfig, variables, dataset, *, votes: int = 1, max_frames: int = 0,
-             mesh=None, switches=None, vmapped: bool = False) -> dict | list[dict]:
+             mesh=None, switches=None, vmapped: bool = False, skips: SkipLog | None = None
+             ) -> dict | list[dict]:
     """One-shot :meth:`Evaluator.evaluate`."""
     return Evaluator(config, model_cfg, mesh, vmapped=vmapped).evaluate(
-        variables, dataset, switches=switches, votes=votes, max_frames=max_frames)
+        variables, dataset, switches=switches, votes=votes, max_frames=max_frames, skips=skips)

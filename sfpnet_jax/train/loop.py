@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
+import os
 import pathlib
 import time
 from typing import Any, Sequence
@@ -27,21 +29,26 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding
 
+from sfpnet_jax.data import BadFrame, SkipLog
 from sfpnet_jax.data.pipeline import steps_per_epoch, train_batches
+from sfpnet_jax.errors import ConfigError
 from sfpnet_jax.model.sfpnet import Switches
 from sfpnet_jax.sparse.batch import ShapeStabilizer
 from sfpnet_jax.train import config as config_lib
 from sfpnet_jax.train.checkpoint import CheckpointManager, abstract_like
 from sfpnet_jax.train.evaluator import Evaluator
 from sfpnet_jax.train.log_utils import MetricWriter, ProgressBar
-from sfpnet_jax.train.losses import with_frequency_weights
+from sfpnet_jax.train.losses import frequency_class_weights, label_counts
 from sfpnet_jax.train.parallel import (agree_shapes, entry_spec, fetch, make_mesh, place, process_shard,
                                        shard_batch)
 from sfpnet_jax.train.state import TrainState, create_train_state
 from sfpnet_jax.train.step import create_model, make_train_step
 from sfpnet_jax.train.variants import Entry, create_stacked_state, stacked_switches
 
-__all__ = ["NonFiniteLoss", "StepCache", "TrainResult", "train_and_evaluate"]
+__all__ = ["NonFiniteLoss", "StepCache", "TrainResult", "train_and_evaluate", "class_counts",
+           "with_cached_frequency_weights"]
+
+CLASS_COUNTS_FILE = "class_counts.json"
 
 
 class NonFiniteLoss(RuntimeError):
@@ -85,6 +92,7 @@ class TrainResult:
     val: Any = None                   # the last validation (a dict; a list per entry if stacked)
     best: dict = dataclasses.field(default_factory=lambda: {"miou": float("nan")})
     frames_per_s: float = float("nan")
+    skipped_frames: list = dataclasses.field(default_factory=list)   # [(path, reason)] skipped as bad
 
 
 class _NoWriter:
@@ -103,6 +111,58 @@ def _scalars(metrics: dict, names: Sequence[str] | None, prefix: str) -> dict[st
     return {f"{prefix}/{k}/{n}": float(np.asarray(v)[i]) for k, v in metrics.items() for i, n in enumerate(names)}
 
 
+def class_counts(dataset, workdir: str | pathlib.Path | None = None, skips: SkipLog | None = None
+                 ) -> np.ndarray:
+    """``[K]`` points per class over ``dataset``'s labels, cached in ``workdir/class_counts.json``
+    under the dataset's :meth:`~sfpnet_jax.data.base.LidarDataset.fingerprint` (a start or
+    resume on unchanged data reads no frame; changed files, labels or label table recount).
+    Frames are read under the dataset's ``on_bad_frame`` policy (bad ones go to ``skips``).
+    Without a workdir, or for a dataset without a fingerprint, nothing is cached."""
+    info = dataset.info
+    fingerprint = dataset.fingerprint() if hasattr(dataset, "fingerprint") else None
+    path = pathlib.Path(workdir) / CLASS_COUNTS_FILE if workdir is not None and fingerprint else None
+    if path is not None and path.exists():
+        try:
+            cached = json.loads(path.read_text())
+        except (OSError, ValueError):
+            cached = {}
+        if cached.get("fingerprint") == fingerprint and len(cached.get("counts", ())) == info.num_classes:
+            return np.asarray(cached["counts"], np.int64)
+    read = getattr(dataset, "read", dataset.__getitem__)
+
+    def labels():
+        for i in range(len(dataset)):
+            f = read(i)
+            if isinstance(f, BadFrame):
+                if skips is not None:
+                    skips.add_bad(f)
+                continue
+            yield f.labels
+
+    counts = label_counts(labels(), info.num_classes, info.ignore_label)
+    if path is not None and jax.process_index() == 0:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps({"fingerprint": fingerprint, "split": dataset.split,
+                                   "counts": counts.tolist()}))
+        os.replace(tmp, path)              # atomic: a reader never sees half a file
+    return counts
+
+
+def with_cached_frequency_weights(loss_cfg, dataset, workdir: str | pathlib.Path | None = None,
+                                  skips: SkipLog | None = None):
+    """``loss_cfg`` with ``class_weights`` from the label frequencies of ``dataset`` (as
+    :func:`sfpnet_jax.train.losses.with_frequency_weights`, the counts from :func:`class_counts`:
+    cached in ``workdir``) when ``class_weight_power`` > 0 and no explicit weights are given."""
+    power = float(loss_cfg.get("class_weight_power", 0.0))
+    if power <= 0 or len(loss_cfg.class_weights):
+        return loss_cfg
+    counts = class_counts(dataset, workdir, skips)
+    out = loss_cfg.copy_and_resolve_references()
+    out.class_weights = tuple(float(w) for w in frequency_class_weights(counts, power))
+    return out
+
+
 def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence[Entry] | None = None,
                        num_devices: int | None = None, mesh=None, stop_after: int | None = None,
                        quiet: bool = False, validate: bool = True, checkpoint: bool = True,
@@ -114,6 +174,10 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     ``config.seed``). ``validate``: run the val split every ``eval_every_epochs`` epochs and at
     the end. ``stop_after``: stop after this many steps of this call (tests, benchmarks).
     ``steps``/``stabilizer``: share compiled steps / padded shapes between runs.
+
+    Bad frames (``config.dataset_kwargs.on_bad_frame='skip'``) are left out of their batch and
+    of validation; the result's ``skipped_frames`` lists them (the worker processes report them
+    to this one). Bad configs raise :class:`~sfpnet_jax.errors.ConfigError`.
     """
     workdir = pathlib.Path(workdir)
     main = jax.process_index() == 0
@@ -125,15 +189,16 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     model_cfg = config_lib.model_config(config, info)
     train_ds = config_lib.make_dataset(config, config.train_split)
     val_ds = config_lib.make_dataset(config, config.val_split) if validate and config.val_split else None
+    skips = SkipLog.of(train_ds, val_ds)
     if len(train_ds) < config.batch_size:
-        raise SystemExit(f"error: the {config.train_split} split has {len(train_ds)} frames, fewer than "
-                         f"batch_size={config.batch_size}")
+        raise ConfigError(f"the {config.train_split} split has {len(train_ds)} frames, fewer than "
+                          f"batch_size={config.batch_size}")
     num_steps = config_lib.total_steps(config, len(train_ds))
     spe = steps_per_epoch(len(train_ds), config.batch_size)
     mesh = mesh or make_mesh(num_devices)
 
     # The step and the initial state.
-    loss_cfg = with_frequency_weights(config.loss, train_ds)
+    loss_cfg = with_cached_frequency_weights(config.loss, train_ds, workdir, skips)
     steps = steps or StepCache()
     optimizer, _, train_step = steps.get(config, model_cfg, num_steps, mesh, info.ignore_label,
                                          vmapped=stacked, loss_cfg=loss_cfg)
@@ -157,8 +222,8 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
             held = ckpt.restore_meta(resumed).get("entries", names)
             if held != names:
                 ckpt.close()
-                raise SystemExit(f"error: {workdir}/checkpoints holds entries {held}, not {names}; "
-                                 f"use another --workdir")
+                raise ConfigError(f"{workdir}/checkpoints holds entries {held}, not {names}; "
+                                  f"use another --workdir")
         # newest step that reads back (a damaged one is named and set aside), straight into the
         # state's sharding on the mesh (replicated, or a stack's entries split over devices)
         target = NamedSharding(mesh, entry_spec(mesh, stacked))
@@ -180,7 +245,8 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     if jax.process_count() > 1 and stabilize.agree is None:
         stabilize.agree = agree_shapes        # equal padded shapes on every process
     shard, num_shards, local_devices = process_shard(mesh)
-    raw = train_batches(train_ds, config, model_cfg, local_devices, start, shard=shard, num_shards=num_shards)
+    raw = train_batches(train_ds, config, model_cfg, local_devices, start, shard=shard, num_shards=num_shards,
+                        skips=skips)
     batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), spe))
     writer = (MetricWriter(str(workdir), resume_step=start, tensorboard=not stacked) if main
               else _NoWriter())
@@ -239,7 +305,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
             scores = None
             if eval_now:
                 variables = {"params": state.params, "batch_stats": state.batch_stats}
-                last_eval = evaluator.evaluate(variables, val_ds, switches=switches,
+                last_eval = evaluator.evaluate(variables, val_ds, switches=switches, skips=skips,
                                                votes=int(config.tta_votes), max_frames=int(config.eval_max_frames))
                 if stacked:
                     writer.write_scalars(step, {f"val/{k}/{n}": r[k] for n, r in zip(names, last_eval)
@@ -274,4 +340,5 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     return TrainResult(state=fetch(state), steps=step, total_steps=num_steps, seconds=seconds,
                        first_step_s=first_step_s, skipped=skipped, final_loss=final_loss,
                        compiled_shapes=stabilize.num_shapes, resumed_from=resumed, val=last_eval, best=best,
-                       frames_per_s=(step - start) * config.batch_size / max(seconds, 1e-9))
+                       frames_per_s=(step - start) * config.batch_size / max(seconds, 1e-9),
+                       skipped_frames=skips.entries)

@@ -13,13 +13,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from sfpnet_jax.errors import UserInputError
+from sfpnet_jax.errors import ConfigError
 
 __all__ = ["ConfigError", "validate_config"]
-
-
-class ConfigError(UserInputError):
-    """A config field holds a value that cannot run."""
 
 
 def _layout(key: str) -> str:
@@ -87,6 +83,9 @@ def validate_config(config, *, training: bool = True) -> None:
         errors.append(f"config.point_range={pr!r}: expected () or (xmin, ymin, zmin, xmax, ymax, zmax)")
     elif pr and not all(float(pr[i]) < float(pr[i + 3]) for i in range(3)):
         errors.append(f"config.point_range={pr!r}: each min must be below its max")
+    obf = _get(config, "dataset_kwargs.on_bad_frame")
+    if obf is not None and obf not in ("raise", "skip"):
+        errors.append(f"config.dataset_kwargs.on_bad_frame={obf!r}: expected 'raise' or 'skip'")
     dtype = _get(config, "compute_dtype")
     if dtype is not None and str(dtype) not in ("float32", "bfloat16"):
         errors.append(f"config.compute_dtype={dtype!r}: expected 'float32' or 'bfloat16'")

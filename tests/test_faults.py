@@ -1,0 +1,208 @@
+"""Issue 27's faults, each with a test that fails on the code before the fix: bad frames never
+borrow another frame's data and are reported across worker processes, checkpoints survive a
+transient read error, one error model, bad input as one line, cached class-frequency counts."""
+
+from __future__ import annotations
+
+import io
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from experiments import common
+from sfpnet_jax.cli import run
+from sfpnet_jax.data import BadFrame, DatasetError, SkipLog, SyntheticDataset, write_synthetic
+from sfpnet_jax.data import pipeline
+from sfpnet_jax.errors import ConfigError, UserInputError
+
+UNKNOWN_RAW_ID = 7777
+
+
+def tiny_config(root: str, **over):
+    c = common.load_config("synthetic")
+    c.data_root = root
+    c.voxel_size = 0.4
+    c.model.m = 8
+    c.model.layers = (8, 12, 16)
+    c.model.block_reps = 1
+    c.model.unet_layers = (1, 2, 3)
+    c.model.drop_path_rate = 0.0
+    c.batch_size = 2
+    c.num_workers = 0
+    c.shape_warmup_batches = 1
+    c.dataset_kwargs.on_bad_frame = "skip"
+    for k, v in over.items():
+        c[k] = v
+    return c
+
+
+def _split_files(root: pathlib.Path, split: str) -> list[pathlib.Path]:
+    ds = SyntheticDataset(root=str(root), split=split)
+    return [pathlib.Path(ds._items[i][3]) for i in range(len(ds))]
+
+
+@pytest.fixture(scope="module")
+def bad_root(tmp_path_factory) -> tuple[pathlib.Path, dict]:
+    """A simulated SemanticKITTI-layout root with one frame per split whose label file holds an
+    unknown raw id (it passes the size checks and fails on reading)."""
+    root = tmp_path_factory.mktemp("bad") / "sim"
+    write_synthetic(str(root), lidar="spinning", num_frames=8, seed=3, val_fraction=0.5)
+    bad = {}
+    for split, k in (("train", 1), ("val", 0)):
+        lab = _split_files(root, split)[k]
+        raw = np.fromfile(lab, np.uint32)
+        raw[:5] = UNKNOWN_RAW_ID
+        raw.tofile(lab)
+        bad[split] = (k, str(lab))
+    return root, bad
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault 1: a bad frame is never replaced by its neighbour; the parent learns what was skipped
+
+
+def test_a_bad_frame_is_itself_not_its_neighbour(bad_root):
+    root, bad = bad_root
+    k, lab = bad["train"]
+    ds = SyntheticDataset(root=str(root), split="train", on_bad_frame="skip")
+    got = ds.read(k)
+    assert isinstance(got, BadFrame) and got.index == k and str(UNKNOWN_RAW_ID) in got.reason
+    with pytest.raises(DatasetError, match=str(UNKNOWN_RAW_ID)):
+        ds[k]                                    # before the fix: frame k + 1 under index k
+    assert ds.read(k + 1).frame_id == ds.frame_ids[k + 1]
+
+
+def _real_frames(batch) -> int:
+    lv = batch.levels[0]
+    return int(np.unique(np.asarray(lv.sample_id)[np.asarray(lv.valid)]).size)
+
+
+def test_eval_batches_leave_the_bad_frame_out_and_the_worker_reports_it(bad_root):
+    root, bad = bad_root
+    k, lab = bad["val"]
+    config = tiny_config(str(root))
+    ds = common.make_dataset(config, "val")
+    mcfg = common.model_config(config)
+    skips = SkipLog()
+    got = list(pipeline.eval_batches(ds, config, mcfg, 1, num_workers=1, skips=skips))  # a grain worker
+    indices = [i for _, idx in got for i in idx]
+    assert indices == [i for i in range(len(ds)) if i != k]
+    assert sum(_real_frames(b) for b, _ in got) == len(ds) - 1
+    assert [p for p, _ in skips.entries] == [ds._item_path(ds._items[k])]
+    assert "skipped 1 bad frame(s): " in skips.summary() and str(UNKNOWN_RAW_ID) in skips.summary()
+
+
+def test_training_batches_drop_the_bad_frame_without_a_duplicate(bad_root):
+    root, bad = bad_root
+    k, _ = bad["train"]
+    ds = common.make_dataset(tiny_config(str(root)), "train")
+    config = tiny_config(str(root), batch_size=len(ds))        # one step = the whole split
+    mcfg = common.model_config(config)
+    skips = SkipLog()
+    it = pipeline.train_batches(ds, config, mcfg, 1, 0, skips=skips)
+    b0, b1 = next(it), next(it)                                  # epochs 0 and 1
+    it.close()
+    assert _real_frames(b0) == _real_frames(b1) == len(ds) - 1  # before: len(ds) (one twice)
+    assert len(skips) == 1 and skips.entries[0][0] == ds._item_path(ds._items[k])
+
+
+def test_every_batch_bad_still_gives_a_batch_with_nothing_to_learn(bad_root):
+    root, bad = bad_root
+    config = tiny_config(str(root))
+    mcfg = common.model_config(config)
+    pack = pipeline.PackGood(pipeline.packer(config, mcfg, 1, True, 255, frames=2), 4)
+    out = pack([(0, BadFrame(0, "a", "x")), (1, BadFrame(1, "b", "y"))])
+    assert out.indices == () and len(out.bad) == 2
+    assert (np.asarray(out.batch.labels) == 255).all() and (np.asarray(out.batch.point_labels) == 255).all()
+
+
+def test_on_bad_frame_is_a_validated_config_field():
+    from experiments import train
+
+    _, config = train.parse_args(["--config.dataset_kwargs.on_bad_frame=skip", "--config.num_workers=0"])
+    assert config.dataset_kwargs.on_bad_frame == "skip"    # before: "no such field"
+    with pytest.raises(ConfigError, match="on_bad_frame='maybe': expected 'raise' or 'skip'"):
+        train.parse_args(["--config.dataset_kwargs.on_bad_frame=maybe"])
+    err = io.StringIO()
+    assert run(lambda: train.parse_args(["--config.dataset_kwargs.on_bad_frame=maybe"]), stderr=err) == 2
+    assert err.getvalue().count("\n") == 1 and err.getvalue().startswith("error: ")
+
+
+@pytest.fixture(scope="module")
+def untrained_workdir(bad_root, tmp_path_factory) -> pathlib.Path:
+    """A workdir holding an untrained checkpoint of the tiny model (no training needed)."""
+    from sfpnet_jax.train import config as config_lib
+    from sfpnet_jax.train.checkpoint import CheckpointManager
+    from sfpnet_jax.train.state import create_train_state
+
+    root, _ = bad_root
+    config = tiny_config(str(root))
+    config.dataset_kwargs.on_bad_frame = "raise"
+    wd = tmp_path_factory.mktemp("wd")
+    config_lib.save_config(wd, config)
+    optimizer, _ = config_lib.make_optimizer_for(config, 4)
+    state = create_train_state(common.model_config(config), optimizer, 0)
+    with CheckpointManager(str(wd), async_save=False) as mgr:
+        mgr.save(0, state, meta={"step": 0}, force=True)
+    return wd
+
+
+@pytest.mark.slow          # two commands, each compiling the forward (~40 s each on 2 cores)
+def test_predict_and_evaluate_skip_the_bad_frame(bad_root, untrained_workdir, tmp_path, capsys):
+    from experiments import evaluate, predict
+
+    root, bad = bad_root
+    k, lab = bad["val"]
+    ds = SyntheticDataset(root=str(root), split="val")
+    out = tmp_path / "pred"
+    argv = ["--workdir", str(untrained_workdir), "--split", "val", "--config.num_workers=0"]
+    with pytest.raises(DatasetError, match=str(UNKNOWN_RAW_ID)):     # the default: raise
+        predict.main(argv + ["--out", str(out)])
+    capsys.readouterr()
+    assert predict.main(argv + ["--out", str(out), "--config.dataset_kwargs.on_bad_frame=skip"]) == 0
+    printed = capsys.readouterr().out
+    written = sorted(p.stem for p in out.rglob("*.label"))
+    assert written == sorted(ds.frame_ids[i].split("/")[-1] for i in range(len(ds)) if i != k)
+    assert f"skipped 1 bad frame(s): {ds._item_path(ds._items[k])}" in printed
+    js = tmp_path / "eval.json"
+    assert evaluate.main(argv + ["--out", str(js), "--config.dataset_kwargs.on_bad_frame=skip"]) == 0
+    d = json.loads(js.read_text())
+    assert d["frames"] == len(ds) - 1 and len(d["skipped_frames"]) == 1
+    assert "skipped 1 bad frame(s)" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault 6: the class-frequency counts are cached in the workdir under the dataset's fingerprint
+
+
+def test_class_counts_cached_by_fingerprint(tmp_path, monkeypatch):
+    from sfpnet_jax.data.semantickitti import KittiLayoutDataset
+    from sfpnet_jax.train.loop import CLASS_COUNTS_FILE, class_counts
+
+    root = tmp_path / "sim"
+    write_synthetic(str(root), lidar="spinning", num_frames=4, seed=4, val_fraction=0.5)
+    reads = []
+    load = KittiLayoutDataset._load
+    monkeypatch.setattr(KittiLayoutDataset, "_load", lambda self, item: reads.append(item) or load(self, item))
+    ds = SyntheticDataset(root=str(root), split="val")
+    first = class_counts(ds, tmp_path)
+    assert len(reads) == len(ds) and (tmp_path / CLASS_COUNTS_FILE).exists()
+    reads.clear()
+    again = class_counts(SyntheticDataset(root=str(root), split="val"), tmp_path)  # a second start
+    assert reads == [] and (again == first).all()
+    # a changed label file changes the fingerprint: counted again
+    lab = pathlib.Path(ds._items[1][3])
+    raw = np.fromfile(lab, np.uint32)
+    raw[:10] = raw[10]
+    raw.tofile(lab)
+    third = class_counts(SyntheticDataset(root=str(root), split="val"), tmp_path)
+    assert len(reads) == len(ds) and third.sum() == first.sum()
+
+
+def test_unknown_dataset_is_a_user_error():
+    from sfpnet_jax.data import canonical_name
+
+    with pytest.raises(UserInputError, match="unknown dataset 'kitti360'"):
+        canonical_name("kitti360")
