@@ -15,16 +15,44 @@ import numpy as np
 import pytest
 
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
+from sfpnet_jax.train.state import init_variables, init_variables_flax
 
 CFG = SFPNetConfig(m=16, layers=(16, 32, 48), block_reps=1, classes=7, input_c=4)
 
 
+def _by_path(tree) -> dict:
+    return {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
 @pytest.fixture(scope="module")
-def params():
-    variables = jax.jit(SFPNet(CFG).init)(jax.random.PRNGKey(3), dummy_batch(CFG))
-    return {jax.tree_util.keystr(p): np.asarray(x)
-            for p, x in jax.tree_util.tree_flatten_with_path(variables["params"])[0]}
+def flax_variables():
+    """The modules' own initializers (``model.init``, compiled once)."""
+    return init_variables_flax(CFG, 3)
+
+
+@pytest.fixture(scope="module", params=["host", "flax"])
+def params(request, flax_variables):
+    """Both initialisations: ``init_variables`` (the host draw that ``create_train_state`` uses)
+    and the modules' initializers; every formula test runs on each."""
+    variables = init_variables(CFG, 3) if request.param == "host" else flax_variables
+    return _by_path(variables["params"])
+
+
+def test_host_draw_has_the_modules_structure_and_is_deterministic(flax_variables):
+    host = init_variables(CFG, 3)
+    assert jax.tree_util.tree_structure(host) == jax.tree_util.tree_structure(flax_variables)
+    for (path, a), b in zip(_by_path(host).items(), _by_path(flax_variables).values()):
+        assert a.shape == b.shape and a.dtype == b.dtype, path
+    flax_stats = _by_path(flax_variables["batch_stats"])
+    assert flax_stats.keys() == _by_path(host["batch_stats"]).keys() and flax_stats
+    for path, x in _by_path(host["batch_stats"]).items():
+        np.testing.assert_array_equal(x, 0.0 if path.endswith("['mean']") else 1.0, err_msg=path)
+        np.testing.assert_array_equal(x, flax_stats[path], err_msg=path)
+    again, other = _by_path(init_variables(CFG, 3)["params"]), _by_path(init_variables(CFG, 4)["params"])
+    for path, x in _by_path(host["params"]).items():
+        np.testing.assert_array_equal(x, again[path], err_msg=path)        # same seed: same values
+        if x.size > 1 and x.std() > 0:
+            assert not np.array_equal(x, other[path]), path                # another seed: others
 
 
 NORMS = ("bn", "bn1", "bn2", "ln", "norm1", "norm2")

@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.model.sfpnet import SFPNet, Switches, dummy_batch
-from sfpnet_jax.train.state import TrainState
+from sfpnet_jax.model.sfpnet import Switches
+from sfpnet_jax.train.state import TrainState, init_variables
 
 __all__ = ["Variant", "Entry", "entries_for", "stack", "index", "stacked_switches",
            "init_stacked_variables", "create_stacked_state"]
@@ -82,12 +82,9 @@ def stacked_switches(entries: Sequence[Entry], focal_level: int) -> Switches:
 
 
 def init_stacked_variables(model_cfg: SFPNetConfig, seeds: Sequence[int]) -> dict:
-    """``model.init`` for every seed in one compiled (vmapped) program; slice i equals
+    """The initial variables of every seed, stacked; slice i equals
     ``sfpnet_jax.train.state.init_variables(model_cfg, seeds[i])``."""
-    model = SFPNet(model_cfg)
-    dummy = dummy_batch(model_cfg)
-    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    return jax.jit(jax.vmap(lambda k: model.init(k, dummy)))(keys)
+    return stack([init_variables(model_cfg, int(s)) for s in seeds])
 
 
 def create_stacked_state(model_cfg: SFPNetConfig, optimizer, seeds: Sequence[int]) -> TrainState:
@@ -95,4 +92,5 @@ def create_stacked_state(model_cfg: SFPNetConfig, optimizer, seeds: Sequence[int
     variables = init_stacked_variables(model_cfg, seeds)
     params = variables["params"]
     return TrainState(step=jnp.zeros((len(seeds),), jnp.int32), params=params,
-                      batch_stats=variables["batch_stats"], opt_state=jax.vmap(optimizer.init)(params))
+                      batch_stats=variables["batch_stats"],
+                      opt_state=jax.jit(jax.vmap(optimizer.init))(params))
