@@ -206,3 +206,72 @@ def test_unknown_dataset_is_a_user_error():
 
     with pytest.raises(UserInputError, match="unknown dataset 'kitti360'"):
         canonical_name("kitti360")
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault 2: a transient read error is retried and raised, never taken for a damaged checkpoint
+
+
+def _two_steps(tmp_path):
+    from sfpnet_jax.train.checkpoint import CheckpointManager
+
+    with CheckpointManager(tmp_path, async_save=False) as mngr:
+        mngr.save(1, {"x": np.zeros(3, np.float32)}, meta={"step": 1})
+        mngr.save(2, {"x": np.ones(3, np.float32)}, meta={"step": 2})
+    return CheckpointManager(tmp_path, async_save=False, retry_backoff_s=0.0)
+
+
+def _failing_reads(monkeypatch, mngr, error: OSError, times: int) -> list[int]:
+    """The orbax manager's restore raises ``error`` (as orbax would, wrapped) ``times`` times."""
+    calls: list[int] = []
+    real = mngr._mngr.restore
+
+    def restore(step, *a, **k):
+        calls.append(step)
+        if len(calls) <= times:
+            try:
+                raise error
+            except OSError as e:
+                raise ValueError(f"reading step {step} failed") from e
+        return real(step, *a, **k)
+
+    monkeypatch.setattr(mngr._mngr, "restore", restore)
+    return calls
+
+
+@pytest.mark.parametrize("code", ["EIO", "ETIMEDOUT"])
+def test_transient_read_error_is_retried_not_set_aside(tmp_path, monkeypatch, code):
+    import errno
+
+    mngr = _two_steps(tmp_path)
+    calls = _failing_reads(monkeypatch, mngr, OSError(getattr(errno, code), "flaky NFS"), times=2)
+    state, meta = mngr.restore(target_like={"x": np.zeros(3, np.float32)})
+    assert meta == {"step": 2} and np.asarray(state["x"]).tolist() == [1, 1, 1]   # the newest
+    assert calls == [2, 2, 2]
+    assert not any(n.endswith(".damaged") for n in __import__("os").listdir(mngr.directory))
+    mngr.close()
+
+
+def test_persistent_read_error_raises_and_leaves_the_step(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    mngr = _two_steps(tmp_path)
+    calls = _failing_reads(monkeypatch, mngr, OSError(errno.EIO, "disk gone"), times=100)
+    with pytest.raises(ValueError) as e:
+        mngr.restore(target_like={"x": np.zeros(3, np.float32)})
+    assert isinstance(e.value.__cause__, OSError) and e.value.__cause__.errno == errno.EIO
+    assert calls == [2] * (mngr.read_retries + 1)         # bounded; before: step 1 restored
+    assert sorted(os.listdir(mngr.directory)) == ["1", "2"] and mngr.all_steps() == [1, 2]
+    mngr.close()
+
+
+def test_missing_file_is_still_damage(tmp_path, monkeypatch, capfd):
+    import os
+
+    mngr = _two_steps(tmp_path)
+    calls = _failing_reads(monkeypatch, mngr, FileNotFoundError(2, "no such file", "x/_METADATA"), times=1)
+    _, meta = mngr.restore(target_like={"x": np.zeros(3, np.float32)})
+    assert meta == {"step": 1} and calls == [2, 1]        # no retry of a missing file
+    assert os.path.isdir(os.path.join(mngr.directory, "2.damaged"))
+    mngr.close()

@@ -36,15 +36,23 @@ longer lists it, so retention and later saves at that step are unaffected) and t
 step is returned. When no step reads back, the newest step's error is raised unchanged (a config
 that does not match the checkpoints fails every step alike and renames nothing). The decision is
 taken from every process's result, so all processes agree.
+
+**Transient read errors** are not damage: an ``OSError`` (EIO, ETIMEDOUT, ESTALE... on a network
+filesystem; found anywhere in the exception's cause chain) other than a missing file is retried
+``read_retries`` times with a short doubling back-off (``retry_backoff_s``, 0.5 s: at most 3.5 s
+in all by default) and then raised, on every process, leaving every step where it is. A missing
+file (``FileNotFoundError``), a truncated file or a metadata file that does not parse is damage.
 """
 
 from __future__ import annotations
 
+import errno
 import functools
 import logging
 import math
 import os
 import sys
+import time
 from typing import Any, Mapping
 
 import jax
@@ -52,7 +60,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
-__all__ = ["CheckpointManager", "abstract_like", "save_pytree", "load_pytree"]
+__all__ = ["CheckpointManager", "TransientReadError", "abstract_like", "save_pytree", "load_pytree",
+           "transient_os_error"]
 
 _TMP_SUFFIX = ".orbax-checkpoint-tmp"
 DAMAGED_SUFFIX = ".damaged"
@@ -122,6 +131,33 @@ def _all_processes_ok(ok: bool) -> bool:
     return bool(np.min(multihost_utils.process_allgather(np.int32(ok))))
 
 
+def _worst_outcome(code: int) -> int:
+    """The largest of every process's outcome code (0 read, 1 damaged, 2 transient failure)."""
+    if jax.process_count() == 1:
+        return code
+    return int(np.max(multihost_utils.process_allgather(np.int32(code))))
+
+
+# OSErrors that say the file is not there (or is not a file): damage, not a transient fault
+_MISSING = (errno.ENOENT, errno.ENOTDIR, errno.EISDIR)
+
+
+def transient_os_error(e: BaseException) -> OSError | None:
+    """The ``OSError`` in ``e``'s cause/context chain that is worth retrying (an I/O error,
+    time-out, stale handle...), or ``None``: no OSError, or a missing file (damage)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError):
+            return None if isinstance(e, FileNotFoundError) or e.errno in _MISSING else e
+        e = e.__cause__ or e.__context__
+    return None
+
+
+class TransientReadError(RuntimeError):
+    """Another process could not read a checkpoint step (a transient I/O error persisted)."""
+
+
 def _first_line(e: BaseException) -> str:
     text = (str(e) or type(e).__name__).strip().splitlines()
     return f"{type(e).__name__}: {text[0] if text else ''}"[:300]
@@ -141,6 +177,8 @@ class CheckpointManager:
         ``force=True``).
       cleanup_tmp: delete tmp dirs of interrupted saves (orbax's ``cleanup_tmp_directories``:
         started on open, done before the first save); ``removed_tmp_dirs`` names those found.
+      read_retries: retries of a restore that failed with a transient ``OSError``.
+      retry_backoff_s: the first retry's wait; each further one waits twice as long.
     """
 
     def __init__(
@@ -154,6 +192,8 @@ class CheckpointManager:
         save_interval_steps: int = 1,
         subdir: str = "checkpoints",
         cleanup_tmp: bool = True,
+        read_retries: int = 3,
+        retry_backoff_s: float = 0.5,
     ) -> None:
         if max_to_keep < 1:
             raise ValueError(f"max_to_keep must be >= 1, got {max_to_keep}")
@@ -161,6 +201,8 @@ class CheckpointManager:
             raise ValueError(f"best_mode must be 'max' or 'min', got {best_mode!r}")
         self.directory = os.path.abspath(os.path.join(os.fspath(workdir), subdir))
         self.best_metric = best_metric
+        self.read_retries = int(read_retries)
+        self.retry_backoff_s = float(retry_backoff_s)
         self.removed_tmp_dirs = (sorted(n for n in os.listdir(self.directory) if _TMP_SUFFIX in n)
                                  if cleanup_tmp and os.path.isdir(self.directory) else [])
         policies: list[Any] = [ocp.checkpoint_managers.LatestN(n=max_to_keep)]
@@ -232,12 +274,27 @@ class CheckpointManager:
         clean = {} if metrics is None else _clean_metrics(metrics)
         return bool(self._mngr.save(int(step), args=args, metrics=clean, force=force))
 
-    def _restore_step(self, step: int, target_like: Any) -> tuple[Any, dict[str, Any]]:
+    def _restore_once(self, step: int, target_like: Any) -> tuple[Any, dict[str, Any]]:
         state_args = (ocp.args.StandardRestore(_with_sharding(target_like)) if target_like is not None
                       else ocp.args.StandardRestore())
         out = self._mngr.restore(
             int(step), args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore()))
         return out["state"], dict(out["meta"] or {})
+
+    def _restore_step(self, step: int, target_like: Any) -> tuple[Any, dict[str, Any]]:
+        """One step, retrying transient ``OSError`` s (bounded back-off), then raising them."""
+        for attempt in range(self.read_retries + 1):
+            try:
+                return self._restore_once(step, target_like)
+            except Exception as e:  # noqa: BLE001 -- classified below, re-raised unless transient
+                io_error = transient_os_error(e)
+                if io_error is None or attempt == self.read_retries:
+                    raise
+                wait = self.retry_backoff_s * 2 ** attempt
+                print(f"warning: reading checkpoint {self.step_dir(step)} failed ({_first_line(io_error)}); "
+                      f"retry {attempt + 1}/{self.read_retries} in {wait:.1f} s", file=sys.stderr, flush=True)
+                time.sleep(wait)
+        raise AssertionError("unreachable")
 
     def restore(self, step: int | None = None, target_like: Any = None) -> tuple[Any, dict[str, Any]]:
         """Restore ``(state, meta)`` of ``step``, or of the newest step that reads back.
@@ -248,7 +305,8 @@ class CheckpointManager:
         leaves, shardings, read directly into those shardings. Without it the raw saved tree
         (dicts / lists, jax arrays) is returned.
 
-        With ``step=None`` a damaged newest step is set aside (see module doc). Raises
+        With ``step=None`` a damaged newest step is set aside (see module doc); a transient
+        ``OSError`` is retried and then raised with every step left in place. Raises
         ``FileNotFoundError`` if there is no checkpoint.
         """
         if step is not None:
@@ -262,7 +320,14 @@ class CheckpointManager:
                 result, err = self._restore_step(s, target_like), None
             except Exception as e:  # noqa: BLE001 -- a damaged step raises whatever its reader does
                 result, err = None, e
-            if not _all_processes_ok(err is None):
+            transient = err is not None and transient_os_error(err) is not None
+            outcome = _worst_outcome(0 if err is None else 2 if transient else 1)
+            if outcome == 2:              # an I/O fault, here or on another process: nothing moves
+                if transient:
+                    raise err
+                raise TransientReadError(f"checkpoint {self.step_dir(s)} could not be read on another "
+                                         "process (a transient I/O error); no step was set aside")
+            if outcome == 1:
                 failed.append((s, err or RuntimeError("does not read back on another process")))
                 continue
             for bad, e in failed:
