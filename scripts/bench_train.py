@@ -81,8 +81,9 @@ def device_peak_mb() -> float | None:
     return None if peak is None else peak / 2**20
 
 
-def paper_frame_batch(which: str, voxel_size: float, batch: int, dtype: str):
-    """Config, model config, voxelized frames and the packed host batch of the benchmark."""
+def paper_frame_batch(which: str, voxel_size: float, batch: int, dtype: str, lidar=None):
+    """Config, model config, voxelized frames and the packed host batch of the benchmark
+    (``lidar``: a simulator ``LidarSpec`` for the frames instead of the default spinning one)."""
     import numpy as np
 
     from experiments import common
@@ -96,7 +97,7 @@ def paper_frame_batch(which: str, voxel_size: float, batch: int, dtype: str):
     config.compute_dtype = dtype
     info = common.dataset_info(config)
     model_cfg = common.model_config(config, info)
-    frames = [simulate_frame("spinning", seed=s) for s in range(batch)]
+    frames = [simulate_frame("spinning" if lidar is None else lidar, seed=s) for s in range(batch)]
     vox = input_pipeline.Voxelizer(float(config.voxel_size), True)
     aug = input_pipeline.Augment.from_config(config.augment)
     rng = np.random.default_rng(0)
@@ -662,7 +663,7 @@ def _patch_official_imports() -> None:
 
 
 def official_bench(official_dir: str, steps: int, voxel_size: float, threads: int,
-                   serve: bool = False) -> dict:
+                   serve: bool = False, lidar=None) -> dict:
     """Runs inside a subprocess: the authors' ``Semantic`` network, paper configuration, one
     frame (the same voxels as ours), AdamW; median train step after warm-up."""
     import numpy as np
@@ -685,7 +686,7 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
     backbone.Cosine_aug.forward = cpu_pe
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    config, info, mc, frames, fv, host, _ = paper_frame_batch("paper", voxel_size, 1, "float32")
+    config, info, mc, frames, fv, host, _ = paper_frame_batch("paper", voxel_size, 1, "float32", lidar)
     host0 = _first_device(host)
     lv = host0.levels[0]
     n = int(np.asarray(lv.valid).sum())

@@ -17,6 +17,9 @@ def _per_level(v, n: int) -> tuple:
     return v
 
 
+REMAT_CHOICES = ("none", "block", "level")
+
+
 @dataclasses.dataclass(frozen=True)
 class SFPNetConfig:
     """Hyper-parameters of SFPNet, named as in the authors' code.
@@ -63,8 +66,30 @@ class SFPNetConfig:
     # Runtime: activations and matmuls in this dtype ("bfloat16" for mixed precision); parameters,
     # normalisation statistics, pooling and logits stay float32.
     compute_dtype: str = "float32"
+    # Runtime: the sparse-convolution lowering (sfpnet_jax.sparse.ops: "auto" = $SFPNET_CONV_IMPL
+    # if set, else "scan" on CPU and "accelerator" on GPU/TPU; or "scan", "flat", "chunked",
+    # "grouped", "accelerator") and the bound on one chunk's temporaries of the chunked lowerings.
+    conv_impl: str = "auto"
+    conv_chunk_bytes: int = 256 << 20
+    # Runtime: rematerialisation in the backward pass ("none"; "block": every residual block and
+    # SFP block recomputes its forward from its input; "level": every residual stack and SFP block
+    # of a U-Net level does). Same results, less memory, more time.
+    remat: str = "none"
 
     def __post_init__(self):
+        from sfpnet_jax.errors import UserInputError
+        from sfpnet_jax.sparse.ops import IMPLS
+
+        if self.conv_impl not in IMPLS:
+            raise UserInputError(f"model config conv_impl must be one of {', '.join(IMPLS)}; "
+                                 f"got {self.conv_impl!r}")
+        if self.remat not in REMAT_CHOICES:
+            raise UserInputError(f"model config remat must be one of {', '.join(REMAT_CHOICES)}; "
+                                 f"got {self.remat!r}")
+        if (isinstance(self.conv_chunk_bytes, bool) or not isinstance(self.conv_chunk_bytes, int)
+                or self.conv_chunk_bytes <= 0):
+            raise UserInputError("model config conv_chunk_bytes must be a positive integer, got "
+                                 f"{self.conv_chunk_bytes!r}")
         n = len(self.layers)
         for name in ("focal_r", "focal_th", "focal_h"):
             spec = _per_level(getattr(self, name), n)

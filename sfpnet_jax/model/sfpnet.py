@@ -90,6 +90,17 @@ def drop_path(x: Array, rate: float, rng: Array | None, deterministic: bool) -> 
     return jnp.where(mask, x / keep, 0.0).astype(x.dtype)
 
 
+def remat_module(cls: type[nn.Module], enabled: bool, static_argnums: tuple[int, ...]):
+    """``cls`` itself, or (``enabled``) its rematerialised version: in the backward pass the
+    module's forward is recomputed from its inputs instead of keeping its activations (JAX's
+    default checkpoint policy: nothing inside is saved). Parameter names are unchanged, so
+    checkpoints and the authors' weights apply either way. ``static_argnums`` count ``self``
+    as 0 (Python values such as ``train`` must be static)."""
+    if not enabled:
+        return cls
+    return nn.remat(cls, static_argnums=static_argnums, prevent_cse=True)
+
+
 class ResidualBlock(nn.Module):
     """BN -> ReLU -> 3^3 subm conv -> BN -> ReLU -> 3^3 subm conv, plus identity or 1x1 conv."""
 
@@ -105,9 +116,11 @@ class ResidualBlock(nn.Module):
         else:
             shortcut = SubMConv3d(self.features, KernelSpec.cubic(1), name="i_branch")(x, level)
         y = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name, name="bn1")(x, level.valid, train)
-        y = SubMConv3d(self.features, k3, name="conv1")(nn.relu(y), level)
+        y = SubMConv3d(self.features, k3, impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
+                       name="conv1")(nn.relu(y), level)
         y = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name, name="bn2")(y, level.valid, train)
-        y = SubMConv3d(self.features, k3, name="conv2")(nn.relu(y), level)
+        y = SubMConv3d(self.features, k3, impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
+                       name="conv2")(nn.relu(y), level)
         return y + shortcut
 
 
@@ -117,8 +130,9 @@ class ResidualStack(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, level: Level, train: bool) -> Array:
+        block = remat_module(ResidualBlock, self.cfg.remat == "block", static_argnums=(3,))
         for i in range(self.cfg.block_reps):
-            x = ResidualBlock(self.features, self.cfg, name=f"block{i}")(x, level, train)
+            x = block(self.features, self.cfg, name=f"block{i}")(x, level, train)
         return x
 
 
@@ -130,7 +144,9 @@ class FocalLayer(nn.Module):
 
     @nn.compact
     def __call__(self, ctx: Array, level: Level) -> Array:
-        ctx = SubMConv3d(ctx.shape[-1], self.spec, use_bias=True, name="ctx")(ctx, level)
+        c = self.cfg
+        ctx = SubMConv3d(ctx.shape[-1], self.spec, use_bias=True, impl=c.conv_impl,
+                         chunk_bytes=c.conv_chunk_bytes, name="ctx")(ctx, level)
         return LayerNorm(self.cfg.ln_eps, name="ln")(jax.nn.gelu(ctx, approximate=False))
 
 
@@ -206,7 +222,8 @@ class DownPath(nn.Module):
 
     def setup(self):
         self.bn = BatchNorm(self.cfg.bn_eps, self.cfg.bn_momentum, self.cfg.bn_axis_name)
-        self.down = DownConv3d(self.features)
+        self.down = DownConv3d(self.features, impl=self.cfg.conv_impl,
+                               chunk_bytes=self.cfg.conv_chunk_bytes)
         nn.share_scope(self, self.down)
 
     def __call__(self, x: Array, level: Level, coarse: Level, train: bool) -> Array:
@@ -223,7 +240,8 @@ class UpPath(nn.Module):
 
     def setup(self):
         self.bn = BatchNorm(self.cfg.bn_eps, self.cfg.bn_momentum, self.cfg.bn_axis_name)
-        self.up = UpConv3d(self.features)
+        self.up = UpConv3d(self.features, impl=self.cfg.conv_impl,
+                           chunk_bytes=self.cfg.conv_chunk_bytes)
         nn.share_scope(self, self.up)
 
     def __call__(self, x: Array, coarse: Level, fine: Level, train: bool) -> Array:
@@ -242,10 +260,12 @@ class UBlock(nn.Module):
         c = self.cfg
         planes = c.layers[self.level]
         lvl = batch.levels[self.level]
-        x = ResidualStack(planes, c, name="blocks")(x, lvl, train)
+        stack = remat_module(ResidualStack, c.remat == "level", static_argnums=(3,))
+        x = stack(planes, c, name="blocks")(x, lvl, train)
         if c.has_sfp_block(self.level):
-            x = SFPBlock(c.focal_kernels(self.level), c, c.drop_path(self.level),
-                         name="focalblk")(x, lvl, batch.num_frames, switches, train)
+            sfp = remat_module(SFPBlock, c.remat in ("block", "level"), static_argnums=(3, 5))
+            x = sfp(c.focal_kernels(self.level), c, c.drop_path(self.level),
+                    name="focalblk")(x, lvl, batch.num_frames, switches, train)
         if self.level + 1 < c.num_levels:
             coarse = batch.levels[self.level + 1]
             skip = x
@@ -253,7 +273,7 @@ class UBlock(nn.Module):
             y = UBlock(c, self.level + 1, name="u")(y, batch, switches, train)
             y = UpPath(planes, c, name="deconv")(y, coarse, lvl, train)
             x = jnp.concatenate([skip, y], axis=-1)
-            x = ResidualStack(planes, c, name="blocks_tail")(x, lvl, train)
+            x = stack(planes, c, name="blocks_tail")(x, lvl, train)
         return x
 
 
@@ -289,7 +309,8 @@ class SFPNet(nn.Module):
         x = jnp.concatenate([feats, positional_embedding(batch.positions)], axis=-1)
         x = x.astype(jnp.dtype(c.compute_dtype))
         lvl0 = batch.levels[0]
-        x = SubMConv3d(c.m, KernelSpec.cubic(3), name="input_conv")(x, lvl0)
+        x = SubMConv3d(c.m, KernelSpec.cubic(3), impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
+                       name="input_conv")(x, lvl0)
         x = UBlock(c, 0, name="unet")(x, batch, switches, train)
         x = OutputLayer(c, name="output_layer")(x, lvl0, train)
         return Dense(c.classes, name="linear")(x).astype(jnp.float32)

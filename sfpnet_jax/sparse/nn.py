@@ -61,6 +61,8 @@ class SubMConv3d(nn.Module):
     features: int
     spec: KernelSpec
     use_bias: bool = False
+    impl: str = "auto"                 # the lowering (sfpnet_jax.sparse.ops.sparse_conv)
+    chunk_bytes: int | None = None     # chunk bound of the chunked lowerings
 
     @nn.compact
     def __call__(self, x: Array, level: Level) -> Array:
@@ -72,7 +74,8 @@ class SubMConv3d(nn.Module):
         bias = None if bias is None else bias.astype(x.dtype)
         if self.spec.volume == 1:
             return ops.pointwise_conv(x, kernel[0], bias)
-        return ops.subm_conv(x, kernel, level.rulebook(self.spec), self.spec, bias)
+        return ops.subm_conv(x, kernel, level.rulebook(self.spec), self.spec, bias, impl=self.impl,
+                             chunk_bytes=self.chunk_bytes)
 
 
 class DownConv3d(nn.Module):
@@ -80,11 +83,14 @@ class DownConv3d(nn.Module):
     ``fine.down``); kernel ``[8, C_in, C_out]``, no bias."""
 
     features: int
+    impl: str = "auto"
+    chunk_bytes: int | None = None
 
     @nn.compact
     def __call__(self, x: Array, fine: Level, coarse: Level) -> Array:
         kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
-        return ops.down_conv(x, kernel.astype(x.dtype), fine.down, coarse.capacity)
+        return ops.down_conv(x, kernel.astype(x.dtype), fine.down, coarse.capacity, impl=self.impl,
+                             chunk_bytes=self.chunk_bytes)
 
 
 class UpConv3d(nn.Module):
@@ -92,12 +98,15 @@ class UpConv3d(nn.Module):
     transpose of ``fine.down``); kernel ``[8, C_in, C_out]``, no bias."""
 
     features: int
+    impl: str = "auto"
+    chunk_bytes: int | None = None
 
     @nn.compact
     def __call__(self, x: Array, coarse: Level, fine: Level) -> Array:
         del coarse  # the pairs live in fine.down; the argument keeps the direction explicit
         kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
-        return ops.up_conv(x, kernel.astype(x.dtype), fine.down, fine.capacity)
+        return ops.up_conv(x, kernel.astype(x.dtype), fine.down, fine.capacity, impl=self.impl,
+                           chunk_bytes=self.chunk_bytes)
 
 
 def masked_moments(x: Array, valid: Array,

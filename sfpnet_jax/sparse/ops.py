@@ -483,27 +483,41 @@ def chunk_tiles(num_tiles: int, tile: int, c: int, d: int, itemsize: int,
     return int(max(1, min(num_tiles, chunk_bytes // per_tile)))
 
 
-def _chunked_rulebook(in_rows, out_rows, kernel, num_in: int, num_out: int, m: int,
-                      num_kernels: int, grouped: bool):
-    """The tiles as ``[num_chunks, m, tile]`` (``[num_chunks, m]`` kernels), the last chunk
-    filled with padding tiles (sentinel rows ``num_in + p`` / ``num_out + p``: zero inputs,
-    dropped outputs). ``grouped``: tiles sorted by kernel offset (stable), padding tiles (first
-    row a sentinel) counted under the last offset, so every chunk is grouped for ragged_dot."""
-    t, tile = in_rows.shape
-    if grouped:
-        key = jnp.where(in_rows[:, 0] < num_in, kernel, num_kernels - 1)
-        order = jnp.argsort(key, stable=True)
-        in_rows, out_rows, kernel = in_rows[order], out_rows[order], key[order]
-    nc = -(-t // m)
-    extra = nc * m - t
-    if extra:
-        p = jnp.arange(tile, dtype=in_rows.dtype)
-        in_rows = jnp.concatenate([in_rows, jnp.broadcast_to(num_in + p, (extra, tile))])
-        out_rows = jnp.concatenate([out_rows, jnp.broadcast_to(num_out + p, (extra, tile))])
-        fill = num_kernels - 1 if grouped else 0
-        kernel = jnp.concatenate([kernel, jnp.full((extra,), fill, kernel.dtype)])
-    return (in_rows.reshape(nc, m, tile), out_rows.reshape(nc, m, tile),
-            kernel.reshape(nc, m).astype(jnp.int32))
+class _Chunks:
+    """The rulebook read chunk by chunk, without copying it: chunk ``i`` is tiles
+    ``[start, start + m)`` with ``start = min(i m, T - m)`` (the last chunk overlaps the one
+    before; its tiles already done there get sentinel rows: zero inputs, dropped outputs).
+    ``grouped``: tiles are visited in kernel-offset order (a stable sort of the ``[T]`` kernel
+    ids, padding tiles counted under the last offset), so every chunk is grouped for ragged_dot."""
+
+    def __init__(self, in_rows, out_rows, kernel, num_in: int, num_out: int, m: int,
+                 num_kernels: int, grouped: bool):
+        t, tile = in_rows.shape
+        self.in_rows, self.out_rows, self.m, self.t = in_rows, out_rows, m, t
+        self.num_in, self.num_out, self.num_chunks = num_in, num_out, -(-t // m)
+        self.pad = jnp.arange(tile, dtype=in_rows.dtype)
+        self.order = None
+        self.kernel = kernel.astype(jnp.int32)
+        if grouped:
+            self.kernel = jnp.where(in_rows[:, 0] < num_in, self.kernel, num_kernels - 1)
+            self.order = jnp.argsort(self.kernel, stable=True).astype(jnp.int32)
+
+    def __call__(self, i):
+        """Chunk ``i``: in rows, out rows ``[m, tile]``, kernel ids ``[m]``."""
+        m = self.m
+        start = jnp.minimum(i * m, self.t - m)
+        if self.order is None:
+            ir = lax.dynamic_slice_in_dim(self.in_rows, start, m)
+            orr = lax.dynamic_slice_in_dim(self.out_rows, start, m)
+            k = lax.dynamic_slice_in_dim(self.kernel, start, m)
+        else:
+            idx = lax.dynamic_slice_in_dim(self.order, start, m)
+            ir, orr, k = self.in_rows[idx], self.out_rows[idx], self.kernel[idx]
+        if self.t % m:
+            fresh = (start + jnp.arange(m)) >= i * m
+            ir = jnp.where(fresh[:, None], ir, self.num_in + self.pad)
+            orr = jnp.where(fresh[:, None], orr, self.num_out + self.pad)
+        return ir, orr, k
 
 
 def _group_sizes(k, tile: int, num_kernels: int):
@@ -511,12 +525,11 @@ def _group_sizes(k, tile: int, num_kernels: int):
     return jax.ops.segment_sum(jnp.full(k.shape, tile, jnp.int32), k, num_kernels)
 
 
-def _chunked_setup(x, w, in_rows, out_rows, kernel, num_out, chunk_bytes, grouped):
+def _chunked_setup(x, w, in_rows, out_rows, kernel, num_out, chunk_bytes, grouped) -> _Chunks:
     t, tile = in_rows.shape
     m = chunk_tiles(t, tile, w.shape[1], w.shape[2], jnp.dtype(jnp.result_type(x, w)).itemsize,
                     chunk_bytes)
-    return _chunked_rulebook(in_rows, out_rows, kernel, x.shape[0], num_out, m, w.shape[0],
-                             grouped)
+    return _Chunks(in_rows, out_rows, kernel, x.shape[0], num_out, m, w.shape[0], grouped)
 
 
 def _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped):
@@ -524,11 +537,11 @@ def _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped
     dt = acc0.dtype
     x, w = jnp.asarray(x), jnp.asarray(w)
     tile = in_rows.shape[1]
-    ic, oc, kc = _chunked_setup(x, w, in_rows, out_rows, kernel, acc0.shape[0], chunk_bytes, grouped)
-    m = kc.shape[1]
+    chunks = _chunked_setup(x, w, in_rows, out_rows, kernel, acc0.shape[0], chunk_bytes, grouped)
+    m = chunks.m
 
-    def body(acc, chunk):
-        ir, orr, k = chunk
+    def body(acc, i):
+        ir, orr, k = chunks(i)
         xg = _gather_any(x, ir.reshape(-1))                                      # [m * tile, C]
         if grouped:
             y = lax.ragged_dot(xg, w, _group_sizes(k, tile, w.shape[0]), preferred_element_type=dt)
@@ -537,7 +550,7 @@ def _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped
                            preferred_element_type=dt).reshape(m * tile, -1)
         return _scatter_add_any(acc, orr.reshape(-1), y), None
 
-    acc, _ = lax.scan(body, acc0, (ic, oc, kc))
+    acc, _ = lax.scan(body, acc0, jnp.arange(chunks.num_chunks, dtype=jnp.int32))
     return acc
 
 
@@ -547,12 +560,12 @@ def _chunked_backward(x, w, in_rows, out_rows, kernel, g, dx0, dw0, chunk_bytes,
     tile = in_rows.shape[1]
     x, w = jnp.asarray(x), jnp.asarray(w)
     g = g.astype(x.dtype)
-    ic, oc, kc = _chunked_setup(x, w, in_rows, out_rows, kernel, g.shape[0], chunk_bytes, grouped)
-    m = kc.shape[1]
+    chunks = _chunked_setup(x, w, in_rows, out_rows, kernel, g.shape[0], chunk_bytes, grouped)
+    m = chunks.m
 
-    def body(carry, chunk):
+    def body(carry, i):
         dx, dw = carry
-        ir, orr, k = chunk
+        ir, orr, k = chunks(i)
         rows_in = ir.reshape(-1)
         xg = _gather_any(x, rows_in)                                             # [m * tile, C]
         gg = _gather_any(g, orr.reshape(-1))                                     # [m * tile, D]
@@ -568,7 +581,7 @@ def _chunked_backward(x, w, in_rows, out_rows, kernel, g, dx0, dw0, chunk_bytes,
         dx = _scatter_add_any(dx, rows_in, dxg.astype(dx.dtype))
         return (dx, dw), None
 
-    (dx, dw), _ = lax.scan(body, (dx0, dw0), (ic, oc, kc))
+    (dx, dw), _ = lax.scan(body, (dx0, dw0), jnp.arange(chunks.num_chunks, dtype=jnp.int32))
     return dx, dw
 
 

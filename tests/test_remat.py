@@ -1,0 +1,84 @@
+"""Rematerialisation (``SFPNetConfig.remat``) and the conv lowering chosen by the model config:
+same training-mode loss, gradients and BatchNorm statistics as without, on a small config."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfpnet_jax.errors import UserInputError
+from sfpnet_jax.model.config import SFPNetConfig
+from sfpnet_jax.model.sfpnet import SFPNet, Switches
+from sfpnet_jax.sparse.batch import build_batch
+from tests.test_model import make_frame
+
+# Two levels, one residual block per stage, two focal levels: the smallest config that has every
+# remat unit (residual blocks, stacks, SFP blocks, down/up), so that it compiles quickly.
+SMALL = SFPNetConfig(input_c=3, m=8, classes=5, layers=(8, 12), block_reps=1, focal_level=2,
+                     focal_r=((3, 1, 1),), focal_th=((3, 1, 1),), focal_h=((3, 1, 1),),
+                     unet_layers=(1, 2))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    batch = build_batch([make_frame(0), make_frame(1, 250)], SMALL.kernels_per_level(), tile=32)
+    variables = jax.jit(SFPNet(SMALL).init)(jax.random.PRNGKey(0), batch)
+    r = jnp.asarray(np.random.default_rng(0).standard_normal((batch.feats.shape[0], SMALL.classes)),
+                    jnp.float32)
+    return batch, variables, r
+
+
+def _compiled_step(cfg, batch, variables, r):
+    """Compiled training-mode loss, gradients and new statistics (drop-path on: rng inside)."""
+    model = SFPNet(cfg)
+
+    def loss(params, stats, batch):
+        logits, new = model.apply({"params": params, "batch_stats": stats}, batch,
+                                  Switches.full(cfg.focal_level), train=True,
+                                  rngs={"dropout": jax.random.PRNGKey(3)}, mutable=["batch_stats"])
+        return (logits * r).sum(), new["batch_stats"]
+
+    f = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    return f.lower(variables["params"], variables["batch_stats"], batch).compile()
+
+
+def _run(compiled, batch, variables):
+    (l, stats), g = compiled(variables["params"], variables["batch_stats"], batch)
+    return l, stats, g
+
+
+def test_remat_gives_the_same_loss_grads_and_stats(setup):
+    batch, variables, r = setup
+    assert SMALL.remat == "none" and SMALL.drop_path_rate > 0
+    base = _compiled_step(SMALL, batch, variables, r)
+    l0, s0, g0 = _run(base, batch, variables)
+    # (its memory effect is measured by scripts/bench_memory.py, not asserted here: on XLA:CPU
+    # this config's compiled temporaries do not shrink, see docs/memory.md)
+    for mode in ("block", "level"):
+        comp = _compiled_step(SMALL.replace(remat=mode), batch, variables, r)
+        l1, s1, g1 = _run(comp, batch, variables)
+        np.testing.assert_array_equal(np.asarray(l1), np.asarray(l0), err_msg=mode)
+        for a, b in zip(jax.tree_util.tree_leaves((g1, s1)), jax.tree_util.tree_leaves((g0, s0))):
+            # the loss is bit-identical; gradients agree to float32 reassociation (XLA fuses the
+            # recomputed forward differently): measured up to 8e-5 abs. on values of ~20
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4, err_msg=mode)
+
+
+def test_model_config_selects_the_chunked_lowering(setup):
+    """``conv_impl="chunked"`` (tiny chunks: several per conv) matches the CPU lowering."""
+    batch, variables, r = setup
+    cfg = SMALL.replace(conv_impl="chunked", conv_chunk_bytes=64 << 10)
+    l0, s0, g0 = _run(_compiled_step(SMALL, batch, variables, r), batch, variables)
+    l1, s1, g1 = _run(_compiled_step(cfg, batch, variables, r), batch, variables)
+    np.testing.assert_allclose(np.asarray(l1), np.asarray(l0), rtol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves((g1, s1)), jax.tree_util.tree_leaves((g0, s0))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+
+
+def test_bad_runtime_choices_are_user_errors():
+    with pytest.raises(UserInputError, match="remat"):
+        SFPNetConfig(remat="all")
+    with pytest.raises(UserInputError, match="conv_impl"):
+        SFPNetConfig(conv_impl="cuda")
+    with pytest.raises(UserInputError, match="conv_chunk_bytes"):
+        SFPNetConfig(conv_chunk_bytes=0)
