@@ -37,3 +37,18 @@ def official_small() -> pathlib.Path:
     if not (d / "meta.json").exists():
         pytest.skip(f"reference vectors not found at {d} (set SFPNET_REFERENCE_DIR)")
     return d
+
+
+@pytest.fixture(scope="session")
+def official_pth(official_small) -> pathlib.Path:
+    """The authors' DataParallel ``.pth`` of the fixture; reading it needs the ``torch`` extra."""
+    pytest.importorskip("torch", reason="reading the authors' .pth needs torch (pip install -e '.[torch]')")
+    return official_small / "state_dict_dataparallel.pth"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that read the authors' ``.pth`` carry the ``torch`` marker, so that CI can run
+    them on their own once the extra is installed (``-m torch``)."""
+    for item in items:
+        if "official_pth" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.torch)

@@ -50,10 +50,9 @@ def test_parity_with_official_model(official_small):
                                         "unet.conv", "unet.deconv", "input_conv.in (embedding)"}
 
 
-def test_dataparallel_pth_loads_like_npz(official_small):
-    pytest.importorskip("torch", reason="reading .pth needs the torch extra")
+def test_dataparallel_pth_loads_like_npz(official_small, official_pth):
     cfg = SFPNetConfig.from_official(parity.load_meta(official_small)["config"])
-    a = convert_state_dict(read_state_dict(official_small / "state_dict_dataparallel.pth"), cfg)
+    a = convert_state_dict(read_state_dict(official_pth), cfg)
     b = convert_state_dict(read_state_dict(official_small / "state_dict.npz"), cfg)
     jax.tree_util.tree_map(np.testing.assert_array_equal, a, b)
 

@@ -29,9 +29,12 @@ def meta_config(fixture) -> SFPNetConfig:
 
 # ---- inference -------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name", ["state_dict.npz", "state_dict_dataparallel.pth"])
-def test_infer_config_recovers_the_fixture_config(official_small, name):
-    assert infer_config(read_state_dict(official_small / name)) == meta_config(official_small)
+def test_infer_config_recovers_the_fixture_config(official_small):
+    assert infer_config(read_state_dict(official_small / "state_dict.npz")) == meta_config(official_small)
+
+
+def test_infer_config_recovers_the_fixture_config_from_the_pth(official_small, official_pth):
+    assert infer_config(read_state_dict(official_pth)) == meta_config(official_small)
 
 
 def test_official_shapes_are_the_authors_state_dict(official_small):
@@ -89,8 +92,8 @@ def test_infer_config_rejects_what_is_not_an_sfpnet_state_dict():
         infer_config(sd)
 
 
-def test_parity_with_the_inferred_config_alone(official_small):
-    ckpt = official_small / "state_dict_dataparallel.pth"
+def test_parity_with_the_inferred_config_alone(official_small, official_pth):
+    ckpt = official_pth
     cfg = infer_config(read_state_dict(ckpt))
     checks = parity.check_network(official_small, ckpt, cfg=cfg) + [parity.check_param_count(official_small, cfg)]
     bad = [(c.name, c.max_rel, c.note) for c in checks if not c.ok]
@@ -140,11 +143,11 @@ def parity_script(name: str):
 
 # ---- the dataset check -------------------------------------------------------------------------
 
-def test_wrong_dataset_is_one_line(official_small, tmp_path):
+def test_wrong_dataset_is_one_line(official_pth, tmp_path):
     from experiments import evaluate
     from sfpnet_jax.cli import run
 
-    ckpt = official_small / "state_dict_dataparallel.pth"
+    ckpt = official_pth
     err = io.StringIO()
     rc = run(lambda: evaluate.main(["--official", str(ckpt), "--dataset", "nuscenes",
                                     "--data_root", str(tmp_path)]), stderr=err)
@@ -153,13 +156,13 @@ def test_wrong_dataset_is_one_line(official_small, tmp_path):
                               "nuscenes has 16 and 4 (choose the --dataset it was trained on)\n")
 
 
-def test_official_checkpoint_loads_for_its_dataset_without_a_config(official_small):
+def test_official_checkpoint_loads_for_its_dataset_without_a_config(official_small, official_pth):
     from experiments import common
 
     config = common.load_config("smid")
     assert config.model.m != 8             # the dataset config's widths are the paper's
     _, model_cfg, variables = common.load_variables(
-        official=str(official_small / "state_dict_dataparallel.pth"), config=config)
+        official=str(official_pth), config=config)
     assert config_differences(meta_config(official_small), model_cfg) == []
     assert variables["params"]["linear"]["dense"]["kernel"].shape == (8, 14)
 
