@@ -2,13 +2,13 @@
 ``meta.json``, loaded by ``sfpnet_jax.deploy.Segmenter`` without the model code.
 
     python -m experiments.export --workdir=W | --checkpoint=DIR | --official=FILE.pth
-           [--dataset=NAME --data_root=DIR] --out=DIR [--format=jax] [--capacities=N1,N2]
+           [--dataset=NAME --data_root=DIR] --out=DIR [--format=jax[,onnx]] [--capacities=N1,N2]
            [--scan_split=train --scan_frames=64] [--platforms=cpu,cuda]
 
 The buckets are sized from a scan of ``--scan_frames`` frames of ``--scan_split`` (see
 docs/deploy.md, "The bucket rule"); ``--capacities`` gives the level-0 voxel capacities
-instead of the scan's quantiles. ``--tta`` other than 1 and ``--format=onnx`` are rejected (see
-docs/deploy.md).
+instead of the scan's quantiles. ``--format=jax,onnx`` also writes ``bucket_<i>.onnx`` (jax2onnx,
+the ``flat`` lowering). ``--tta`` other than 1 is rejected (see docs/deploy.md).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ FORMATS = ("jax", "onnx")
 def define_flags(fv: flags.FlagValues) -> None:
     common.define_model_source_flags(fv)
     flags.DEFINE_string("out", None, "output folder", required=True, flag_values=fv)
-    flags.DEFINE_list("format", ["jax"], "jax (jax.export programs); onnx is not supported yet",
+    flags.DEFINE_list("format", ["jax"], "jax (jax.export programs), and onnx (ONNX models beside them, needs the onnx extra)",
                       flag_values=fv)
     flags.DEFINE_list("capacities", [], "level-0 voxel capacities of the buckets (default: from "
                       "the scan)", flag_values=fv)
@@ -51,9 +51,9 @@ def check_flags(args) -> list[int]:
     bad = [f for f in args.format if f not in FORMATS]
     if bad or not args.format:
         raise UserInputError(f"--format: choose from {', '.join(FORMATS)}, got {','.join(args.format)}")
-    if "onnx" in args.format:
-        raise UserInputError("--format=onnx is not supported: jax2onnx does not convert the "
-                             "program (see docs/deploy.md, ONNX); use --format=jax")
+    if "jax" not in args.format:
+        raise UserInputError("--format must include jax (the ONNX models sit beside the jax programs "
+                             "and share their meta.json): --format=jax,onnx")
     if args.tta != 1:
         raise UserInputError(f"--tta={args.tta}: test-time augmentation is not part of the exported "
                              "program (each vote is its own random transform and voxelization); "
@@ -94,6 +94,7 @@ def main(argv=None) -> int:
         args.out, model_cfg, variables, scanned=scanned, voxel_size=float(config.voxel_size),
         point_range=point_range, class_names=info.class_names, tile=int(config.tile),
         capacities=capacities or None, platforms=args.platforms, impl=args.conv_impl,
+        formats=tuple(args.format),
         ignore_label=info.ignore_label, label_maps=label_maps, source=str(source),
         dataset=config.dataset, scan_note=f"{n} frames of split {split!r}")
     print(f"wrote {len(meta['buckets'])} bucket(s) and meta.json under {args.out}")

@@ -229,3 +229,30 @@ def test_export_of_the_authors_checkpoint_gives_their_logits(official_small, tmp
     rel = np.abs(got - want).max() / np.abs(want).max()
     assert rel <= 1e-4, rel
     assert (np.asarray(labels)[:len(want)] == want.argmax(-1)).mean() >= 0.999
+
+
+@pytest.mark.slow
+def test_onnx_export_matches_the_jax_program(exported, tmp_path):
+    pytest.importorskip("jax2onnx", reason="ONNX export needs the onnx extra")
+    pytest.importorskip("onnxruntime", reason="running ONNX needs the onnx extra")
+    _, variables, _, seg = exported
+    layout = ex.layout_of(CFG, TILE)
+    scanned = [host.prepare(f, layout, voxel_size=VOXEL, point_range=RANGE) for f in SMALL_FRAMES]
+    ex.export_model(tmp_path, CFG, variables, scanned=scanned, voxel_size=VOXEL, point_range=RANGE,
+                    class_names=[f"c{i}" for i in range(5)], tile=TILE,
+                    capacities=[max(p.voxels[0] for p in scanned) + 64], platforms=("cpu",),
+                    formats=("jax", "onnx"), log=lambda *_: None)
+    ort_seg = Segmenter.load(tmp_path, backend="onnxruntime", threads=1)
+    for points in SMALL_FRAMES:
+        prep, bucket, inputs = ort_seg.prepare(points)
+        got, labels = ort_seg.run(bucket, inputs)
+        p2, b2, in2 = seg.prepare(points)
+        want, want_labels = (np.asarray(x) for x in seg.run(b2, in2))
+        n = prep.voxels[0]
+        rel = np.abs(got[:n] - want[:n]).max() / np.abs(want[:n]).max()
+        assert rel <= 1e-4, rel
+        same = (labels[:prep.num_points] == want_labels[:prep.num_points]).mean()
+        assert same >= 0.999, same
+        np.testing.assert_array_equal(ort_seg.segment(points), labels[:prep.num_points])
+    with pytest.raises(ExportError, match=r"bucket b\d_\d+ has no ONNX model"):
+        Segmenter.load(exported[0], backend="onnxruntime")

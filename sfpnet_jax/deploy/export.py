@@ -187,6 +187,38 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
     return bytes(exp.serialize()), tuple(exp.platforms)
 
 
+def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
+                *, impl: str = "flat") -> bytes:
+    """The same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops), bytes.
+
+    The function is traced to a jaxpr first and jax2onnx converts that jaxpr's primitives
+    (gather, scatter-add, dot_general, ...): its own ``jnp.take`` override does not accept the
+    ``fill_value`` that the model's per-frame pooling and the point gather use."""
+    try:
+        import jax2onnx  # noqa: PLC0415  (optional extra: pip install 'sfpnet-jax[onnx]')
+    except ImportError:
+        raise UserInputError("--format=onnx needs jax2onnx (pip install 'sfpnet-jax[onnx]')") from None
+    from jax.extend import core as jcore  # noqa: PLC0415
+
+    fn = inference_fn(with_conv_impl(cfg, impl), variables, layout, bucket)
+    with conv_impl(impl):
+        closed = jax.make_jaxpr(fn)(*input_specs(layout, bucket))
+    eval_jaxpr = getattr(jcore, "eval_jaxpr", None) or jax.core.eval_jaxpr
+
+    def replay(*xs):
+        return tuple(eval_jaxpr(closed.jaxpr, closed.consts, *xs))
+
+    model = jax2onnx.to_onnx(replay, input_specs(layout, bucket), model_name="sfpnet",
+                             input_names=onnx_input_names(layout),
+                             output_names=["voxel_logits", "point_labels"])
+    return model.SerializeToString()
+
+
+def onnx_input_names(layout: Layout) -> list[str]:
+    """ONNX input names (``/`` is replaced by ``_``)."""
+    return [n.replace("/", "_") for n in input_names(layout)]
+
+
 def _versions() -> dict:
     import flax  # noqa: PLC0415  (export side only)
     import jaxlib  # noqa: PLC0415
@@ -205,13 +237,15 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                  point_range: Sequence[float] | None, class_names: Sequence[str],
                  tile: int, capacities: Sequence[int] | None = None,
                  platforms: Sequence[str] = ("cpu", "cuda"),
-                 impl: str | Mapping[str, str] | None = None, ignore_label: int = 255, label_maps: Mapping[str, Any] | None = None,
+                 impl: str | Mapping[str, str] | None = None, formats: Sequence[str] = ("jax",),
+                 ignore_label: int = 255, label_maps: Mapping[str, Any] | None = None,
                  source: str = "", dataset: str = "", scan_note: str = "",
                  model_config: Mapping[str, Any] | None = None, log=print) -> dict:
     """Export ``variables`` to ``out``: ``bucket_<i>.jaxexport`` per bucket and ``meta.json``.
 
     ``scanned``: host tables of frames that size the buckets (:func:`host.make_buckets`);
-    ``capacities``: level-0 capacities (default: :func:`host.default_capacities` of the scan).
+    ``capacities``: level-0 capacities (default: :func:`host.default_capacities` of the scan);
+    ``formats``: ``jax`` always, ``onnx`` adds ``bucket_<i>.onnx`` (:func:`export_onnx`).
     Returns the meta dict written."""
     if len(class_names) != cfg.classes:
         raise UserInputError(f"{len(class_names)} class names for a model with {cfg.classes} classes")
@@ -230,6 +264,11 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         name = f"bucket_{i}.jaxexport"
         (out / name).write_bytes(data)
         entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data)})
+        if "onnx" in formats:
+            onnx = export_onnx(cfg, variables, layout, b)
+            (out / f"bucket_{i}.onnx").write_bytes(onnx)
+            entries[-1].update(onnx_file=f"bucket_{i}.onnx", onnx_bytes=len(onnx))
+            log(f"exported bucket {b.name} as ONNX -> {out / f'bucket_{i}.onnx'} ({len(onnx) / 2**20:.1f} MiB)")
         log(f"exported bucket {b.name}: {b.voxels[0]} voxels, {b.points} points -> {out / name} "
             f"({len(data) / 2**20:.1f} MiB, platforms {', '.join(plats)})")
     meta = {
@@ -241,6 +280,7 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         "input_channels": int(cfg.input_c), "num_classes": int(cfg.classes),
         "layout": layout.to_json(), "input_names": input_names(layout),
         "conv_impl": impl if isinstance(impl, str) else dict(impl or DEFAULT_IMPL),
+        "formats": list(formats), "onnx_inputs": onnx_input_names(layout) if "onnx" in formats else None,
         "buckets": entries,
         "bucket_rule": {"capacities": rule,
                         "other_dimensions": "coarser levels' voxels, each rulebook's tiles and the "

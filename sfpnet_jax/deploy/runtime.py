@@ -63,7 +63,8 @@ def _read_meta(root: pathlib.Path) -> dict:
 class Segmenter:
     """An exported SFPNet, ready to segment frames (see the module doc)."""
 
-    def __init__(self, root: pathlib.Path, meta: dict, programs: dict[str, Any]):
+    def __init__(self, root: pathlib.Path, meta: dict, programs: dict[str, Any],
+                 calls: dict[str, Any] | None = None, backend: str = "jax"):
         self.root = root
         self.meta = meta
         self.layout = Layout.from_json(meta["layout"])
@@ -72,17 +73,28 @@ class Segmenter:
         self.voxel_size = float(meta["voxel_size"])
         self.point_range = tuple(meta["point_range"]) if meta["point_range"] else None
         self.input_channels = int(meta["input_channels"])
+        self.backend = backend
         self._exported = programs
-        self._calls = {name: jax.jit(exp.call) for name, exp in programs.items()}
+        self._calls = calls if calls is not None else {name: jax.jit(exp.call) for name, exp in programs.items()}
         self.load_seconds = 0.0
 
     @classmethod
-    def load(cls, path: str | pathlib.Path) -> "Segmenter":
+    def load(cls, path: str | pathlib.Path, *, backend: str = "jax",
+             threads: int | None = None) -> "Segmenter":
         """Read ``meta.json`` and deserialize every bucket's program (:class:`ExportError`
-        naming the file when anything is missing, truncated or of another version)."""
+        naming the file when anything is missing, truncated or of another version).
+
+        ``backend="onnxruntime"`` runs the ``bucket_<i>.onnx`` models instead (exported with
+        ``--format=jax,onnx``) on onnxruntime's CPU provider with ``threads`` intra-op threads."""
         t0 = time.perf_counter()
         root = pathlib.Path(path)
         meta = _read_meta(root)
+        if backend == "onnxruntime":
+            seg = cls._load_onnx(root, meta, threads)
+            seg.load_seconds = time.perf_counter() - t0
+            return seg
+        if backend != "jax":
+            raise ExportError(f"backend must be 'jax' or 'onnxruntime', got {backend!r}")
         backend = jax.default_backend()
         programs = {}
         for entry in meta["buckets"]:
@@ -108,6 +120,33 @@ class Segmenter:
         seg = cls(root, meta, programs)
         seg.load_seconds = time.perf_counter() - t0
         return seg
+
+    @classmethod
+    def _load_onnx(cls, root: pathlib.Path, meta: dict, threads: int | None) -> "Segmenter":
+        try:
+            import onnxruntime as ort  # noqa: PLC0415  (optional extra)
+        except ImportError:
+            raise ExportError("backend='onnxruntime' needs onnxruntime (pip install 'sfpnet-jax[onnx]')") from None
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+            opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        calls = {}
+        for entry in meta["buckets"]:
+            if not entry.get("onnx_file"):
+                raise ExportError(f"{root / META_FILE}: bucket {entry.get('name')} has no ONNX model "
+                                  "(export with --format=jax,onnx)")
+            file = root / entry["onnx_file"]
+            if not file.is_file():
+                raise ExportError(f"{file}: missing (listed in {root / META_FILE})")
+            try:
+                sess = ort.InferenceSession(str(file), sess_options=opts, providers=["CPUExecutionProvider"])
+            except Exception as e:  # noqa: BLE001  (onnxruntime's errors of a corrupt file)
+                raise ExportError(f"{file}: not a loadable ONNX model ({str(e)[:200]})") from None
+            names = [i.name for i in sess.get_inputs()]
+            calls[str(entry["name"])] = (lambda s, n: lambda *xs: tuple(s.run(None, dict(zip(n, xs)))))(sess, names)
+        return cls(root, meta, {}, calls=calls, backend="onnxruntime")
 
     # ------------------------------------------------------------------------------------------
 
