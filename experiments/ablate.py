@@ -44,6 +44,7 @@ import numpy as np
 from absl import flags
 
 from experiments import common, variants
+from sfpnet_jax.cli import UsageError
 from sfpnet_jax.train.config import jsonable
 from sfpnet_jax.train.evaluator import Evaluator
 from sfpnet_jax.train.loop import train_and_evaluate
@@ -191,9 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     names = [n.strip() for n in config.ablation.variants if n.strip()]
     unknown = [n for n in names if n not in variants.BY_NAME]
     if unknown:
-        common.die(f"unknown variant(s) {unknown}; choose from {sorted(variants.BY_NAME)}")
+        raise UsageError(f"unknown variant(s) {unknown}; choose from {sorted(variants.BY_NAME)}")
     if int(config.ablation.seeds) < 1:
-        common.die(f"config.ablation.seeds={config.ablation.seeds}: must be >= 1")
+        raise UsageError(f"config.ablation.seeds={config.ablation.seeds}: must be >= 1")
     from experiments.train import enable_compilation_cache
     from sfpnet_jax.train.parallel import make_stacked_mesh
 
@@ -201,8 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         mesh = make_stacked_mesh(num_entries, args.num_devices, args.entry_shards)
     except ValueError as e:
-        common.die(f"--entry_shards={args.entry_shards}, --num_devices={args.num_devices} "
-                   f"({len(names)} variants x {config.ablation.seeds} seeds): {e}")
+        raise UsageError(f"--entry_shards={args.entry_shards}, --num_devices={args.num_devices} "
+                         f"({len(names)} variants x {config.ablation.seeds} seeds): {e}") from None
     enable_compilation_cache()
     run_ablation(config, args.workdir or f"runs/ablate_{config.dataset}", seeds=int(config.ablation.seeds),
                  names=names, votes=int(config.ablation.tta), mesh=mesh)

@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import json
 import pathlib
@@ -113,7 +112,7 @@ def dataset_config_name(fv: flags.FlagValues) -> str:
 def load_workdir_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
     path = pathlib.Path(workdir) / CONFIG_FILE
     if not path.exists():
-        raise SystemExit(f"error: {workdir} is not a training workdir (no {CONFIG_FILE})")
+        raise UsageError(f"{workdir} is not a training workdir (no {CONFIG_FILE})")
     d = json.loads(path.read_text())
     base = load_config(d.get("dataset", "synthetic"))
     with base.unlocked():
@@ -190,20 +189,11 @@ def load_variables(*, workdir: str | None = None, checkpoint: str | None = None,
         mgr = CheckpointManager(str(root), async_save=False)
         step = mgr.latest_step() if step is None else step
         if step is None:
-            raise SystemExit(f"error: no checkpoint in {root}/checkpoints")
+            raise UsageError(f"no checkpoint in {root}/checkpoints")
         state, _ = mgr.restore(step)
         mgr.close()
         return config, model_cfg, {"params": state["params"], "batch_stats": state["batch_stats"]}
-    raise SystemExit("error: give --workdir, --checkpoint or --official")
-
-
-def die(msg: str) -> None:
-    print(f"error: {msg}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-def asdict(cfg: SFPNetConfig) -> dict:
-    return dataclasses.asdict(cfg)
+    raise UsageError("give --workdir, --checkpoint or --official")
 
 
 def define_model_source_flags(fv: flags.FlagValues) -> None:

@@ -28,6 +28,7 @@ import numpy as np
 from absl import flags
 
 from experiments import common, variants
+from sfpnet_jax.cli import UsageError
 from sfpnet_jax.sparse.batch import ShapeStabilizer
 from sfpnet_jax.train.config import jsonable
 from sfpnet_jax.train.evaluator import Evaluator
@@ -96,7 +97,7 @@ def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, qu
     infos = {p: common.dataset_info(c) for p, c in cfgs.items()}
     model_cfgs = {p: common.model_config(c, infos[p]) for p, c in cfgs.items()}
     if len(set(model_cfgs.values())) != 1:
-        raise SystemExit("error: the scan patterns need different model configs (classes/channels)")
+        raise UsageError("the scan patterns need different model configs (classes/channels)")
     model_cfg = model_cfgs[patterns[0]]
     val = {p: common.make_dataset(cfgs[p], cfgs[p].val_split) for p in patterns}
     steps = StepCache()                                # one compiled step for all three trainings
@@ -174,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     patterns = tuple(p.strip() for p in config.generalize.patterns if p.strip())
     bad = [p for p in patterns if p not in PATTERNS]
     if bad or not patterns:
-        common.die(f"unknown pattern(s) {bad}; choose from {PATTERNS}")
+        raise UsageError(f"unknown pattern(s) {bad}; choose from {PATTERNS}")
     from experiments.train import enable_compilation_cache
 
     enable_compilation_cache()

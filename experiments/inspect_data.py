@@ -20,7 +20,7 @@ import time
 import numpy as np
 from absl import flags
 
-from sfpnet_jax.cli import parse_command
+from sfpnet_jax.cli import UsageError, parse_command
 from sfpnet_jax.data import DATASET_NAMES, BadFrame, SkipLog, count_voxels, get_dataset
 from sfpnet_jax.data.render import render_bev
 
@@ -149,8 +149,7 @@ def main(argv=None) -> int:
     inspect(ds, vs, a.max_frames)
     if a.render:
         if not 0 <= a.frame < len(ds):
-            print(f"--frame {a.frame} out of range [0, {len(ds)})", file=sys.stderr)
-            return 2
+            raise UsageError(f"--frame={a.frame}: out of range [0, {len(ds)})")
         f = ds[a.frame]
         render_bev(f, ds.info, a.render, extent=a.extent)
         print(f"rendered {f.frame_id} ({f.num_points} points) to {a.render}")

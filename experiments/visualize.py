@@ -91,7 +91,7 @@ def _sources(args):
         saved = list(mgr.all_steps())
         mgr.close()
         if not saved:
-            raise SystemExit(f"error: no checkpoint in {args.workdir}/checkpoints")
+            raise UsageError(f"no checkpoint in {args.workdir}/checkpoints")
         if args.steps == "latest":
             steps = [max(saved)]
         elif args.steps == "all":
@@ -100,14 +100,14 @@ def _sources(args):
             try:
                 steps = [int(s) for s in args.steps.split(",") if s.strip()]
             except ValueError:
-                raise SystemExit(f"error: --steps={args.steps!r}: expected latest, all or 1,2,3")
+                raise UsageError(f"--steps={args.steps!r}: expected latest, all or 1,2,3")
             missing = sorted(set(steps) - set(saved))
             if missing:
-                raise SystemExit(f"error: --steps: no checkpoint for step(s) {missing}; saved: {saved}")
+                raise UsageError(f"--steps: no checkpoint for step(s) {missing}; saved: {saved}")
         # latest step first, so that the other views use it
         steps = sorted(steps, reverse=True)
         return [(f"step{s}", dict(workdir=args.workdir, step=s)) for s in steps]
-    raise SystemExit("error: give --workdir, --checkpoint or --official")
+    raise UsageError("give --workdir, --checkpoint or --official")
 
 
 def _class_table(info, num_classes: int):
@@ -144,10 +144,10 @@ def _gate_level(model_cfg, requested: int | None, default: int) -> int:
 
     levels = viz.sfp_levels(model_cfg)
     if not levels:
-        raise SystemExit("error: the model has no SFP block (unet_layers is empty)")
+        raise UsageError("the model has no SFP block (unet_layers is empty)")
     if requested is not None:
         if requested not in levels:
-            raise SystemExit(f"error: --level={requested}: U-Net level without an SFP block; "
+            raise UsageError(f"--level={requested}: U-Net level without an SFP block; "
                              f"levels with one: {levels}")
         return requested
     return default if default in levels else min(levels, key=lambda l: abs(l - default))
@@ -189,14 +189,14 @@ def draw_correlation(model_cfg, inputs, inter, info, out: pathlib.Path, level: i
     class_names, _ = _class_table(info, model_cfg.classes)
     if voxel is not None:
         if not 0 <= voxel < n:
-            raise SystemExit(f"error: --voxel={voxel}: level {level} has {n} voxels")
+            raise UsageError(f"--voxel={voxel}: level {level} has {n} voxels")
         q, how = voxel, f"voxel {voxel}"
     else:
         cls = None
         if query_class is not None:
             low = [c.lower() for c in class_names]
             if query_class.lower() not in low:
-                raise SystemExit(f"error: --query_class={query_class!r}: classes are {', '.join(class_names)}")
+                raise UsageError(f"--query_class={query_class!r}: classes are {', '.join(class_names)}")
             cls = low.index(query_class.lower())
         else:
             cls = viz.default_query_class(class_names)
@@ -266,7 +266,7 @@ def run(argv=None) -> list[str]:
         raise UsageError(f"expected one view of {', '.join(VIEWS + ('all',))}, got {rest}")
     what = rest[0]
     if args.voxel is not None and args.query_class is not None:
-        raise SystemExit("error: give --voxel or --query_class, not both")
+        raise UsageError("give --voxel or --query_class, not both")
     config = common.experiment_config(args)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -295,7 +295,7 @@ def run(argv=None) -> list[str]:
     t0 = time.perf_counter()
     dataset = common.make_dataset(config, split)
     if not 0 <= args.frame < len(dataset):
-        raise SystemExit(f"error: --frame={args.frame}: split {split!r} has {len(dataset)} frames")
+        raise UsageError(f"--frame={args.frame}: split {split!r} has {len(dataset)} frames")
     frame = dataset[args.frame]
     info = dataset.info
     inputs = viz.prepare_frame(frame.points, frame.labels, model_cfg, float(config.voxel_size),

@@ -26,6 +26,7 @@ import sys
 import jax
 
 from sfpnet_jax import parity
+from sfpnet_jax.cli import UsageError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.official import (config_differences, config_from_json, infer_config,
                                        parse_overrides, read_state_dict, resolve_config)
@@ -42,8 +43,11 @@ def resolve(args) -> SFPNetConfig:
     if diffs:
         print("warning: the given config builds another network than the checkpoint's: "
               + "; ".join(diffs), file=sys.stderr)
-    meta = SFPNetConfig.from_official(parity.load_meta(args.fixture)["config"])
-    vs_meta = config_differences(meta, cfg, labels=("meta.json", "used"))
+    meta = parity.load_meta(args.fixture)
+    if "config" not in meta:      # the checkpoint alone defines the network
+        print(f"config: {source}; meta.json has no config to compare with")
+        return cfg
+    vs_meta = config_differences(SFPNetConfig.from_official(meta["config"]), cfg, labels=("meta.json", "used"))
     print(f"config: {source}; " + ("same network as meta.json" if not vs_meta else
                                    "differs from meta.json: " + "; ".join(vs_meta)))
     return cfg
@@ -66,10 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     jax.config.update("jax_default_matmul_precision", "highest")
     if not (args.fixture / "meta.json").exists():
-        print(f"error: {args.fixture} has no meta.json (not a reference fixture folder)", file=sys.stderr)
-        return 2
+        raise UsageError(f"--fixture {args.fixture}: no meta.json (not a reference fixture folder)")
     cfg = resolve(args)
-    checks = [parity.check_param_count(args.fixture, cfg)]
+    checks = [parity.check_param_count(args.fixture, cfg)] if "n_params" in parity.load_meta(args.fixture) else []
     if (args.fixture / "operators.npz").exists():
         checks += parity.check_operators(args.fixture, args.rtol)
     if (args.fixture / "network.npz").exists():

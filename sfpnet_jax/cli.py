@@ -133,6 +133,21 @@ def run(main: Callable[[], int | None], stderr: TextIO | None = None) -> int:
 HELP_FLAGS = ("-h", "--help", "--helpshort", "--helpfull", "-?")
 
 
+def _no_such_field(e: BaseException, argv: Sequence[str]) -> str:
+    """One line for ml_collections' unknown-field error (an ``AttributeError`` for a leaf, a
+    ``KeyError`` for a parent; both say ``'name'`` then ``Did you mean "x" instead of "y"?``):
+    ``--config.a.b=...: no such field 'a' (did you mean 'x'?)``."""
+    import re
+
+    text = str(e.args[0] if e.args else e).replace("\\n", "\n").replace("\\'", "'")
+    lines = text.strip().splitlines() or ["?"]
+    name = lines[0].strip().strip("'\"")
+    m = re.search(r'Did you mean "([^"]+)"', " ".join(lines[1:]))
+    flag = next((a.split("=", 1)[0] for a in argv
+                 if re.match(r"^--?config\.", a) and name in a.split("=", 1)[0].split(".")), "--config")
+    return f"{flag}: no such field '{name}'" + (f" (did you mean '{m.group(1)}'?)" if m else "")
+
+
 def parse_flags(flag_values, argv: Sequence[str], *, doc: str = "", prog: str = "") -> list[str]:
     """Parse ``argv`` (without the program name) into ``flag_values``; returns the positional
     arguments. ``--help`` prints ``doc`` and the flags and exits 0; a flag error, including
@@ -147,9 +162,8 @@ def parse_flags(flag_values, argv: Sequence[str], *, doc: str = "", prog: str = 
         rest = flag_values([prog or sys.argv[0]] + argv)
     except flags.Error as e:
         raise UsageError(str(e)) from None
-    except AttributeError as e:  # config_flags: an override of a field the config does not have
-        name = str(e.args[0] if e.args else e).strip("'\"")
-        raise UsageError(f"--config: no such field '{name}'") from None
+    except (AttributeError, KeyError) as e:  # config_flags: an override of a field the config lacks
+        raise UsageError(_no_such_field(e, argv)) from None
     except OSError as e:  # config_flags: a --config file that does not load
         raise UsageError(str(e)) from None
     return rest[1:]

@@ -106,7 +106,7 @@ def test_absl_flag_errors_exit_2(tmp_path):
     for args, msg in [(("--bogus=1",), "error: Unknown command line flag 'bogus'"),
                       (("--num_devices=x",), "error: flag --num_devices=x"),
                       (("--config.batch_size=x",), "error: flag --config.batch_size=x"),
-                      (("--config.nope=1",), "error: --config: no such field 'nope'"),
+                      (("--config.nope=1",), "error: --config.nope: no such field 'nope'"),
                       (("positional",), "error: unexpected arguments ['positional']")]:
         p = _command("experiments.train", *args)
         assert p.returncode == 2, (args, p.stderr[-2000:])

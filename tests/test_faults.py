@@ -275,3 +275,96 @@ def test_missing_file_is_still_damage(tmp_path, monkeypatch, capfd):
     assert meta == {"step": 1} and calls == [2, 1]        # no retry of a missing file
     assert os.path.isdir(os.path.join(mngr.directory, "2.damaged"))
     mngr.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault 4: one error model (the library raises UserInputError subclasses, never SystemExit)
+
+
+def test_library_raises_user_input_errors_not_system_exit(bad_root):
+    from sfpnet_jax.sparse import MissingKernelError, TableError
+    from sfpnet_jax.sparse.tables import KernelSpec
+
+    assert issubclass(TableError, UserInputError) and issubclass(MissingKernelError, UserInputError)
+    with pytest.raises(TableError):
+        KernelSpec((2, 3, 3))
+    root, _ = bad_root
+    config = tiny_config(str(root), batch_size=3)
+    mcfg = common.model_config(config)
+    with pytest.raises(ConfigError, match="batch_size=3 is not divisible by 2 devices"):
+        pipeline.packer(config, mcfg, 2, False, 255)
+    ds = common.make_dataset(config, "train")
+    with pytest.raises(ConfigError, match="does not split into 2 process shards"):
+        next(pipeline.train_batches(ds, config, mcfg, 1, 0, num_shards=2))
+    from sfpnet_jax.train.loop import train_and_evaluate
+
+    with pytest.raises(ConfigError, match="fewer than batch_size=99"):
+        train_and_evaluate(tiny_config(str(root), batch_size=99), root.parent / "w99", quiet=True)
+
+
+def test_commands_raise_usage_errors_that_in_process_callers_can_catch(tmp_path):
+    from sfpnet_jax.cli import UsageError
+
+    with pytest.raises(UsageError, match="give --workdir, --checkpoint or --official"):
+        common.load_variables()
+    with pytest.raises(UsageError, match="not a training workdir"):
+        common.load_workdir_config(tmp_path)
+    assert not hasattr(common, "die")
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault 7: bad input as a new user types it: one line, exit 2 (or a report)
+
+
+def test_misspelt_config_field_is_one_line_with_the_suggestion():
+    from experiments import train
+
+    err = io.StringIO()
+    assert run(lambda: train.main(["--config.optimizr.lr=1"]), stderr=err) == 2   # before: KeyError
+    assert err.getvalue() == "error: --config.optimizr.lr: no such field 'optimizr' (did you mean 'optimizer'?)\n"
+    err = io.StringIO()
+    assert run(lambda: train.main(["--config.optimizer.lrr=1"]), stderr=err) == 2
+    assert err.getvalue() == "error: --config.optimizer.lrr: no such field 'lrr' (did you mean 'lr'?)\n"
+
+
+def test_inspect_data_unknown_dataset_is_one_line(tmp_path):
+    from experiments import inspect_data
+
+    err = io.StringIO()
+    assert run(lambda: inspect_data.main(["--dataset=kitti360", f"--data_root={tmp_path}"]), stderr=err) == 2
+    assert err.getvalue().startswith("error: unknown dataset 'kitti360'; choose from semantickitti")
+    assert err.getvalue().count("\n") == 1
+
+
+def test_inspect_data_counts_nan_points_of_a_semantickitti_scan(tmp_path, capsys):
+    from experiments import inspect_data
+
+    root = tmp_path / "kitti"
+    write_synthetic(str(root), lidar="spinning", num_frames=3, seed=2)
+    scan = sorted((root / "sequences" / "00" / "velodyne").glob("*.bin"))[0]
+    pts = np.fromfile(scan, np.float32).reshape(-1, 4)
+    pts[[1, 4], 2] = np.nan
+    pts.tofile(scan)
+    capsys.readouterr()
+    assert inspect_data.main(["--dataset=semantickitti", f"--data_root={root}", "--split=all"]) == 0
+    out = capsys.readouterr().out
+    assert "NaN/inf points: 2 in 1 of" in out and f"{scan}: 2 points (2 in xyz)" in out, out
+
+
+def test_check_parity_without_config_in_meta(official_small, tmp_path, capsys):
+    import importlib.util
+    import shutil
+
+    fixture = tmp_path / "fixture"
+    fixture.mkdir()
+    shutil.copy(official_small / "state_dict.npz", fixture)
+    meta = json.loads((official_small / "meta.json").read_text())
+    del meta["config"]
+    (fixture / "meta.json").write_text(json.dumps(meta))
+    spec = importlib.util.spec_from_file_location(
+        "check_parity", pathlib.Path(__file__).resolve().parents[1] / "scripts" / "check_parity.py")
+    check_parity = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check_parity)
+    assert check_parity.main(["--fixture", str(fixture)]) == 0      # before: KeyError: 'config'
+    out = capsys.readouterr().out
+    assert "meta.json has no config to compare with" in out and "n_params" in out

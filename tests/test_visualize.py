@@ -183,7 +183,9 @@ def test_cli_all(env, tmp_path):
                            "--crop", str(CROP), "--dpi", str(DPI), "--level", "2", "--voxel", "0",
                            "--out", str(out)])
     _check_png(out / "correlation_level2.png", scaled("correlation_figure"))
-    with pytest.raises(SystemExit):
+    from sfpnet_jax.cli import UsageError
+
+    with pytest.raises(UsageError, match="without an SFP block"):
         visualize.run(["gates", "--checkpoint", str(env.ckpt), "--data_root", env.root, "--level", "4",
                        "--crop", str(CROP), "--out", str(out)])
 

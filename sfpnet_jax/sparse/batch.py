@@ -18,6 +18,7 @@ import jax
 import numpy as np
 from flax import struct
 
+from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.sparse import tables
 from sfpnet_jax.sparse.capacity import (CapacityError, CapacityPolicy, ShapeStabilizer,
                                         count_shapes, empty_rulebook, fit_rulebook, repad,
@@ -32,8 +33,9 @@ __all__ = [
 ]
 
 
-class MissingKernelError(ValueError):
-    """A batch lacks the rulebook of a kernel that a model needs."""
+class MissingKernelError(UserInputError):
+    """A batch lacks the rulebook of a kernel that a model needs (it was built for another
+    model config: the caller's input)."""
 
 
 def _kernel_names(rulebooks: Mapping) -> str:

@@ -25,11 +25,13 @@ from typing import Sequence
 
 import numpy as np
 
+from sfpnet_jax.errors import UserInputError
+
 DEFAULT_TILE = 256
 
 
-class TableError(ValueError):
-    """Bad input to the table builders."""
+class TableError(UserInputError):
+    """Bad input to the table builders (coordinates, kernel sizes: the caller's input)."""
 
 
 @dataclasses.dataclass(frozen=True, order=True)
