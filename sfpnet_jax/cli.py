@@ -14,12 +14,15 @@ into its own ``absl.flags.FlagValues`` (:func:`parse_flags`), so commands can al
 in-process as ``main(["--flag=value", ...])``. Bad flags (unknown, malformed, a bad
 ``--config.*`` override) raise :class:`UsageError`.
 
-Errors the library raises on purpose for bad input (:class:`~sfpnet_jax.errors.UserInputError`
-and its subclasses: ``DatasetError``, whose message already carries the expected layout
-where a layout is at fault, ``VoxelizationError``, ``CheckpointMismatch``, ``CapacityError``)
-and argument errors raised as ``SystemExit("error: ...")`` are printed to stderr as
-``error: <message>`` and the command exits with :data:`USAGE_EXIT_CODE` (2), without a
-traceback. Every other exception propagates unchanged, traceback included: it is a bug.
+One error model: the library and the commands raise :class:`~sfpnet_jax.errors.UserInputError`
+subclasses for bad input (``DatasetError``, whose message already carries the expected layout
+where a layout is at fault, ``ConfigError``, ``VoxelizationError``, ``CheckpointMismatch``,
+``CapacityError``, ``TableError``, ``MissingKernelError``, and :class:`UsageError` for bad
+arguments), never ``SystemExit``, so in-process callers (ablate, generalize, tests) can catch
+them. Only :func:`run` / :func:`app_run` turn them into ``error: <message>`` on stderr and exit
+code :data:`USAGE_EXIT_CODE` (2), without a traceback (a string ``SystemExit`` from third-party
+code is printed the same way). Every other exception propagates unchanged, traceback included:
+it is a bug.
 
 Programs (:func:`app_run`, and the benchmarks, which call :func:`use_huge_pages` first) restart
 themselves once with glibc's malloc asking for transparent huge pages for its large blocks: see
