@@ -36,6 +36,7 @@ from sfpnet_jax.model.sfpnet import SFPNet, Switches
 from sfpnet_jax.sparse.batch import ShapeStabilizer, SparseBatch
 from sfpnet_jax.train.metrics import confusion_matrix, format_table, segmentation_metrics
 from sfpnet_jax.train.parallel import AXIS, data_shards, entry_spec, fetch, make_mesh, place, shard_batch
+from sfpnet_jax.train.step import CHECK_VMA
 
 __all__ = ["Evaluator", "evaluate", "predict_frames"]
 
@@ -108,7 +109,7 @@ class Evaluator:
 
         ent = self._entry_spec
         step = jax.shard_map(device_step, mesh=self.mesh, in_specs=(ent, ent, P(AXIS), ent),
-                             out_specs=ent, check_vma=False)
+                             out_specs=ent, check_vma=CHECK_VMA)  # why off: train/step.py
         return jax.jit(step, donate_argnums=(0,))
 
     def _build_probs_step(self):
@@ -119,7 +120,7 @@ class Evaluator:
         ent = self._entry_spec
         out = P(AXIS, *ent) if self.vmapped else P(AXIS)
         step = jax.shard_map(device_step, mesh=self.mesh, in_specs=(ent, P(AXIS), ent),
-                             out_specs=out, check_vma=False)
+                             out_specs=out, check_vma=CHECK_VMA)  # why off: train/step.py
         return jax.jit(step)
 
     # ------------------------------------------------------------------------------------------

@@ -22,8 +22,19 @@ from sfpnet_jax.train.losses import focal_loss_terms
 from sfpnet_jax.train.parallel import AXIS, entry_spec
 from sfpnet_jax.train.state import TrainState
 
-__all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_step", "make_train_step",
-           "make_eval_step"]
+__all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_step", "make_train_step"]
+
+
+# shard_map's varying-manual-axes check (``check_vma``) would catch a forgotten ``psum``: an
+# output declared replicated (``P()``) that still varies over the device axis. It cannot be on
+# yet: with it the train and grad steps fail to trace (measured, JAX 0.10.2, 1 and 2 devices;
+# the evaluator's steps run the same forward) at the sparse convolution's chunk loop in ``sfpnet_jax/sparse/ops.py``, whose
+# ``fori_loop`` accumulator starts as an unvarying ``zeros`` and comes back varying over
+# ``data`` ("while_loop body function carry input and carry output must have equal types").
+# That loop needs ``jax.lax.pcast(init, vma_of_its_inputs, to="varying")`` first; then set this
+# True (the steps' own psums are in place for it; on one device the gradients are not
+# psum-ed, see ``make_loss_and_grads``, and would need ``jax.lax.psum`` or a pcast there too).
+CHECK_VMA = False
 
 
 def create_model(model_cfg: SFPNetConfig) -> SFPNet:
@@ -93,7 +104,7 @@ def make_grad_step(model: SFPNet, loss_cfg: Any, ignore_label: int, mesh: Mesh):
 
     specs = LossAndGrads(loss=P(), grads=P(), logits=P(AXIS), batch_stats=P(), counted=P())
     step = jax.shard_map(sharded, mesh=mesh, in_specs=(P(), P(AXIS), P(), P()), out_specs=specs,
-                         check_vma=False)
+                         check_vma=CHECK_VMA)
     return jax.jit(step)
 
 
@@ -148,28 +159,6 @@ def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, sche
 
     ent = entry_spec(mesh, vmapped)
     step = jax.shard_map(sharded, mesh=mesh, in_specs=(ent, P(AXIS), P(), ent),
-                         out_specs=(ent, ent), check_vma=False)
+                         out_specs=(ent, ent), check_vma=CHECK_VMA)
     return jax.jit(step, donate_argnums=(0,))
 
-
-def make_eval_step(model: SFPNet, mesh: Mesh, vmapped: bool = False):
-    """``eval_step(variables, batch, switches) -> point probabilities [D, (V,) P, K]``."""
-
-    def device_eval(variables, batch, switches):
-        logits = model.apply(variables, batch, switches, train=False)
-        probs = jax.nn.softmax(logits.astype(jnp.float32), -1)
-        return jnp.take(probs, batch.point_voxel, axis=0, mode="fill", fill_value=0.0)
-
-    def sharded(variables, batch, switches):
-        batch = jax.tree_util.tree_map(lambda x: x[0], batch)
-        if vmapped:
-            out = jax.vmap(device_eval, in_axes=(0, None, 0))(variables, batch, switches)
-        else:
-            out = device_eval(variables, batch, switches)
-        return out[None]
-
-    ent = entry_spec(mesh, vmapped)
-    out = P(AXIS, *ent) if vmapped else P(AXIS)
-    step = jax.shard_map(sharded, mesh=mesh, in_specs=(ent, P(AXIS), ent), out_specs=out,
-                         check_vma=False)
-    return jax.jit(step)
