@@ -368,3 +368,33 @@ def test_check_parity_without_config_in_meta(official_small, tmp_path, capsys):
     assert check_parity.main(["--fixture", str(fixture)]) == 0      # before: KeyError: 'config'
     out = capsys.readouterr().out
     assert "meta.json has no config to compare with" in out and "n_params" in out
+
+
+# ---------------------------------------------------------------------------------------------
+# Fault 3: the capacities are agreed across processes once per window, not per step
+
+
+def test_shapes_agreed_once_per_window(bad_root):
+    import itertools
+
+    from sfpnet_jax.sparse.capacity import ShapeStabilizer, shape_signature
+
+    root, _ = bad_root
+    config = tiny_config(str(root), batch_size=1)
+    ds = common.make_dataset(config, "train")
+    mcfg = common.model_config(config)
+    raw = list(itertools.islice(pipeline.train_batches(ds, config, mcfg, 1, 0), 7))
+    seen = []
+
+    def agree(template):                 # stands in for parallel.agree_shapes (a collective)
+        seen.append(shape_signature(template))
+        return template
+
+    st = ShapeStabilizer(255, agree=agree, agree_every=3)
+    out = list(st.stabilized(iter(raw), warmup=3))
+    assert len(out) == 7 and st.agreements == len(seen) == 3        # windows 3 + 3 + 1; before: 7
+    for window in (out[:3], out[3:6]):
+        assert len({shape_signature(b) for b in window}) == 1       # one agreed shape per window
+    plain = ShapeStabilizer(255)
+    assert [shape_signature(b) for b in plain.stabilized(iter(raw), warmup=3)][:3] == \
+        [shape_signature(b) for b in out[:3]]

@@ -213,16 +213,22 @@ class ShapeStabilizer:
     Capacities then only grow, so a training run compiles a few times early on and then never
     again (each new shape costs a full XLA compilation). Deterministic for a fixed batch order.
 
-    ``agree``: called on the template before each batch is re-padded and returns the template
-    to use (e.g. ``sfpnet_jax.train.parallel.agree_shapes``: the maximum over processes, so
-    every process pads its part of a batch to the same shapes).
+    ``agree``: returns the template to use given this process's (e.g.
+    ``sfpnet_jax.train.parallel.agree_shapes``: the maximum over processes, so every process
+    pads its part of a batch to the same shapes). It is a collective that waits for every
+    process, so :meth:`stabilized` calls it once per window of ``agree_every`` batches (default:
+    the warm-up length), read ahead and observed first, not once per batch: each process's
+    template then covers its whole window, and every process pads that window to the same
+    shapes. Called directly, the stabilizer agrees on each batch.
     """
 
-    def __init__(self, ignore_label: int = 255, agree=None):
+    def __init__(self, ignore_label: int = 255, agree=None, agree_every: int | None = None):
         self.template: SparseBatch | None = None
         self.ignore_label = ignore_label
         self.signatures: set = set()
         self.agree = agree
+        self.agree_every = agree_every
+        self.agreements = 0               # calls of ``agree`` so far
 
     def observe(self, batch: SparseBatch) -> None:
         """Grow the template to cover ``batch``."""
@@ -231,28 +237,49 @@ class ShapeStabilizer:
         else:
             self.template = _max_template([self.template, batch])
 
-    def stabilized(self, batches: Iterable, warmup: int = 0) -> Iterator:
-        """Yield ``batches`` re-padded; the first ``warmup`` are read ahead to size the
-        template, so that the common case compiles once."""
-        it = iter(batches)
-        head = []
-        for _ in range(warmup):
-            try:
-                head.append(next(it))
-            except StopIteration:
-                break
-        for b in head:
-            self.observe(b[0] if isinstance(b, tuple) else b)
-        for item in itertools.chain(head, it):
-            if isinstance(item, tuple):
-                yield (self(item[0]),) + tuple(item[1:])
-            else:
-                yield self(item)
-
-    def __call__(self, batch: SparseBatch) -> SparseBatch:
-        self.observe(batch)
+    def _agree(self) -> None:
         if self.agree is not None:
             self.template = self.agree(self.template)
+            self.agreements += 1
+
+    def stabilized(self, batches: Iterable, warmup: int = 0) -> Iterator:
+        """Yield ``batches`` re-padded; the first ``warmup`` are read ahead to size the
+        template, so that the common case compiles once. With ``agree``, batches are read in
+        windows (the first ``warmup`` long, then ``agree_every``, default ``max(warmup, 1)``)
+        and the template is agreed once per window."""
+        it = iter(batches)
+        if self.agree is None:
+            head = list(itertools.islice(it, warmup))
+            for b in head:
+                self.observe(b[0] if isinstance(b, tuple) else b)
+            for item in itertools.chain(head, it):
+                yield self._stabilize_item(item, agree=False)
+            return
+        every = max(1, int(self.agree_every or warmup or 1))
+        size = warmup or every
+        while True:
+            window = list(itertools.islice(it, size))
+            if not window:
+                return
+            for b in window:
+                self.observe(b[0] if isinstance(b, tuple) else b)
+            self._agree()
+            for item in window:
+                yield self._stabilize_item(item, agree=False)
+            size = every
+
+    def _stabilize_item(self, item, agree: bool):
+        if isinstance(item, tuple):
+            return (self._pad(item[0], agree),) + tuple(item[1:])
+        return self._pad(item, agree)
+
+    def __call__(self, batch: SparseBatch) -> SparseBatch:
+        return self._pad(batch, agree=True)
+
+    def _pad(self, batch: SparseBatch, agree: bool) -> SparseBatch:
+        self.observe(batch)
+        if agree:
+            self._agree()
         stacked = batch.feats.ndim == 3      # batches with a leading device axis
         if stacked:
             per_dev = [jax.tree_util.tree_map(lambda x, i=i: np.asarray(x)[i], batch)
