@@ -9,6 +9,8 @@ no gradient clipping.
 
 import ml_collections
 
+from sfpnet_jax.train.optim import default_optimizer_config
+
 
 def model_config(**overrides) -> ml_collections.ConfigDict:
     """SFPNet constructor arguments (the paper configuration by default)."""
@@ -40,9 +42,12 @@ def get_config() -> ml_collections.ConfigDict:
     c.num_epochs = 70
     c.num_train_steps = 0                # 0: num_epochs * steps per epoch
     c.seed = 0
-    c.optimizer = ml_collections.ConfigDict(dict(
-        lr=8e-4, weight_decay=0.01, power=0.9, warmup_steps=0, clip_grad_norm=0.0, b1=0.9, b2=0.999,
-        eps=1e-8, total_steps=0))
+    # the optimizer's defaults live in one place (sfpnet_jax.train.optim); here only what a run
+    # sets itself: the schedule's length (0: the run's own number of steps) and clipping off
+    # as a float (0.0), so that --config.optimizer.clip_grad_norm=1.0 overrides it
+    c.optimizer = default_optimizer_config()
+    c.optimizer.total_steps = 0
+    c.optimizer.clip_grad_norm = 0.0
     # class_weight_power > 0 and no explicit class_weights: w_c = (n_c / max n)^-power from the
     # train split's label counts (0.5: inverse square root of the frequency); 0: unweighted.
     c.loss = ml_collections.ConfigDict(dict(gamma=2.0, class_weights=(), class_weight_power=0.0))
