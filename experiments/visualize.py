@@ -100,7 +100,7 @@ def _sources(args):
             try:
                 steps = [int(s) for s in args.steps.split(",") if s.strip()]
             except ValueError:
-                raise UsageError(f"--steps={args.steps!r}: expected latest, all or 1,2,3")
+                raise UsageError(f"--steps={args.steps!r}: expected latest, all or 1,2,3") from None
             missing = sorted(set(steps) - set(saved))
             if missing:
                 raise UsageError(f"--steps: no checkpoint for step(s) {missing}; saved: {saved}")

@@ -183,7 +183,7 @@ def test_save_load_pytree(tmp_path) -> None:
     _assert_same(out, tree)
     raw = load_pytree(path)
     np.testing.assert_array_equal(np.asarray(raw["a"], np.float32), np.arange(6).reshape(2, 3))
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017 -- orbax's error type is not part of its API
         save_pytree(path, tree)  # exists, no overwrite
     tree2 = jax.tree.map(lambda x: x + 1, tree)
     save_pytree(path, tree2, overwrite=True)
@@ -230,7 +230,7 @@ def test_every_step_unreadable_raises_and_renames_nothing(tmp_path) -> None:
     with CheckpointManager(tmp_path, async_save=False) as mngr:
         mngr.save(1, {"x": np.zeros(3, np.float32)})
         mngr.save(2, {"x": np.zeros(3, np.float32)})
-        with pytest.raises(Exception):  # a target that does not match any step (config change)
+        with pytest.raises(Exception):  # noqa: B017 -- a target that matches no step (config change)
             mngr.restore(target_like={"x": np.zeros(3, np.float32), "y": np.zeros(2, np.float32)})
         assert mngr.all_steps() == [1, 2]
         assert not any(d.endswith(".damaged") for d in _list_dir(mngr))

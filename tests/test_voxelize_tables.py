@@ -201,7 +201,7 @@ def test_points_follow_voxels_through_packing():
               for v, p in zip(vox, pts)]
     b = build_batch(frames, [[KernelSpec.cubic(3)]], with_points=True)
     pv = np.asarray(b.point_voxel)
-    for f, p in enumerate(pts):
+    for f in range(len(pts)):
         rows = pv[np.asarray(b.point_sample) == f]
         # each point's row holds the mean of its voxel
         np.testing.assert_allclose(b.feats[rows], vox[f].feats[vox[f].inverse], rtol=1e-6)
