@@ -32,6 +32,8 @@ def define_flags(fv: flags.FlagValues) -> None:
                         "config's training split)", flag_values=fv)
     flags.DEFINE_integer("scan_frames", 64, "frames scanned (0: all)", flag_values=fv)
     flags.DEFINE_list("platforms", ["cpu", "cuda"], "platforms to lower for", flag_values=fv)
+    flags.DEFINE_boolean("precompile", True, "compile every bucket for this machine into "
+                         "OUT/xla_cache (later Segmenter starts skip the compile)", flag_values=fv)
     flags.DEFINE_string("conv_impl", None, "conv lowering for every platform (default: scan on "
                         "CPU, flat on CUDA)", flag_values=fv)
 
@@ -94,7 +96,7 @@ def main(argv=None) -> int:
         args.out, model_cfg, variables, scanned=scanned, voxel_size=float(config.voxel_size),
         point_range=point_range, class_names=info.class_names, tile=int(config.tile),
         capacities=capacities or None, platforms=args.platforms, impl=args.conv_impl,
-        formats=tuple(args.format),
+        formats=tuple(args.format), precompile=args.precompile,
         ignore_label=info.ignore_label, label_maps=label_maps, source=str(source),
         dataset=config.dataset, scan_note=f"{n} frames of split {split!r}")
     print(f"wrote {len(meta['buckets'])} bucket(s) and meta.json under {args.out}")

@@ -207,6 +207,7 @@ def test_segmenter_in_a_fresh_process_imports_no_flax(exported, tmp_path):
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "IMPORTED []" in r.stdout, r.stdout
+    assert any((out / "xla_cache").iterdir())       # the compiled program, for later starts
     np.testing.assert_array_equal(np.load(tmp_path / "labels.npy"), exported[3].segment(SMALL_FRAMES[0]))
 
 

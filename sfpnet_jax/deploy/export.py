@@ -25,6 +25,8 @@ import json
 import pathlib
 import os
 import platform
+import subprocess
+import sys
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import jax
@@ -240,12 +242,16 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                  impl: str | Mapping[str, str] | None = None, formats: Sequence[str] = ("jax",),
                  ignore_label: int = 255, label_maps: Mapping[str, Any] | None = None,
                  source: str = "", dataset: str = "", scan_note: str = "",
-                 model_config: Mapping[str, Any] | None = None, log=print) -> dict:
+                 model_config: Mapping[str, Any] | None = None, precompile: bool = False,
+                 log=print) -> dict:
     """Export ``variables`` to ``out``: ``bucket_<i>.jaxexport`` per bucket and ``meta.json``.
 
     ``scanned``: host tables of frames that size the buckets (:func:`host.make_buckets`);
     ``capacities``: level-0 capacities (default: :func:`host.default_capacities` of the scan);
-    ``formats``: ``jax`` always, ``onnx`` adds ``bucket_<i>.onnx`` (:func:`export_onnx`).
+    ``formats``: ``jax`` always, ``onnx`` adds ``bucket_<i>.onnx`` (:func:`export_onnx`);
+    ``precompile``: compile every bucket for this machine in a fresh runtime process, filling
+    ``out/xla_cache`` (JAX's persistent compilation cache, which ``Segmenter.load`` uses: a
+    later start on the same kind of machine and JAX version skips the compile).
     Returns the meta dict written."""
     if len(class_names) != cfg.classes:
         raise UserInputError(f"{len(class_names)} class names for a model with {cfg.classes} classes")
@@ -298,5 +304,13 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         "source": source, "versions": _versions(),
     }
     (out / META_FILE).write_text(json.dumps(meta, indent=1))
+    if precompile:
+        code = ("import sys; from sfpnet_jax.deploy import Segmenter; "
+                "print(Segmenter.load(sys.argv[1]).warmup())")
+        r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True)
+        if r.returncode:
+            raise RuntimeError(f"precompiling {out} failed:\n{r.stderr[-3000:]}")
+        log(f"compiled {len(buckets)} bucket(s) into {out / 'xla_cache'} in "
+            f"{float(r.stdout.split()[-1]):.1f} s")
     return meta
 

@@ -60,6 +60,19 @@ def _read_meta(root: pathlib.Path) -> dict:
     return meta
 
 
+def _use_compile_cache(root: pathlib.Path, cache: str | bool) -> None:
+    """Point JAX's persistent compilation cache at ``root/xla_cache`` (or ``cache``) unless the
+    process configured one already."""
+    if cache is False or jax.config.jax_compilation_cache_dir:
+        return
+    folder = root / "xla_cache" if cache is True else pathlib.Path(cache)
+    try:
+        folder.mkdir(exist_ok=True)
+    except OSError:
+        return                  # a read-only export folder: compile on every start
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+
+
 class Segmenter:
     """An exported SFPNet, ready to segment frames (see the module doc)."""
 
@@ -80,12 +93,18 @@ class Segmenter:
 
     @classmethod
     def load(cls, path: str | pathlib.Path, *, backend: str = "jax",
-             threads: int | None = None) -> "Segmenter":
+             threads: int | None = None, compile_cache: str | bool = True) -> "Segmenter":
         """Read ``meta.json`` and deserialize every bucket's program (:class:`ExportError`
         naming the file when anything is missing, truncated or of another version).
 
         ``backend="onnxruntime"`` runs the ``bucket_<i>.onnx`` models instead (exported with
-        ``--format=jax,onnx``) on onnxruntime's CPU provider with ``threads`` intra-op threads."""
+        ``--format=jax,onnx``) on onnxruntime's CPU provider with ``threads`` intra-op threads.
+
+        ``compile_cache``: XLA compiles each bucket's program on its first call (tens of seconds
+        for the paper configuration); with ``True`` (default) the compiled programs are kept in
+        JAX's persistent compilation cache under ``DIR/xla_cache`` (where the process has not
+        configured its own cache), so later starts skip the compile; a path: that folder;
+        ``False``: no cache. :meth:`warmup` compiles every bucket ahead of the first frame."""
         t0 = time.perf_counter()
         root = pathlib.Path(path)
         meta = _read_meta(root)
@@ -95,6 +114,7 @@ class Segmenter:
             return seg
         if backend != "jax":
             raise ExportError(f"backend must be 'jax' or 'onnxruntime', got {backend!r}")
+        _use_compile_cache(root, compile_cache)
         backend = jax.default_backend()
         programs = {}
         for entry in meta["buckets"]:
@@ -120,6 +140,13 @@ class Segmenter:
         seg = cls(root, meta, programs)
         seg.load_seconds = time.perf_counter() - t0
         return seg
+
+    def warmup(self) -> float:
+        """Compile every bucket's program now (filling the compile cache); seconds taken."""
+        t0 = time.perf_counter()
+        for name, exp in self._exported.items():
+            self._calls[name].lower(*exp.in_avals).compile()
+        return time.perf_counter() - t0
 
     @classmethod
     def _load_onnx(cls, root: pathlib.Path, meta: dict, threads: int | None) -> "Segmenter":

@@ -1,0 +1,272 @@
+"""Inference latency of a deployed SFPNet: host preparation, the jitted model, the exported
+program (and its start-up), onnxruntime, the authors' PyTorch eval forward, and
+``Segmenter.segment_stream`` against ``segment`` one frame at a time.
+
+    python scripts/bench_infer.py [--configs default,paper] [--repeats 10] [--stream_frames 50]
+                                  [--onnx default] [--official DIR] [--json J]
+
+Per configuration (``default``: the synthetic config's model on bench_train's simulated
+spinning frame at 0.2 m; ``paper``: the paper configuration at 0.1 m, bench_train's
+``paper_frame_batch``), with random weights (latency does not depend on their values):
+
+1. this process (Flax): the jitted model (``model.apply``, eval mode) on the frame's own batch;
+   the export (``sfpnet_jax.deploy.export.export_model``; buckets from the frames used) and,
+   for configs in ``--onnx``, the ONNX export;
+2. a fresh process that imports only the runtime (``sfpnet_jax.deploy``: no Flax): import,
+   ``Segmenter.load`` (deserialize) and the first ``segment`` (= ready time); p50/p95 per frame
+   of host preparation (voxelize, tables, padding) and of the exported program; onnxruntime with
+   1 and 2 threads; frames/s of ``segment_stream`` vs ``segment`` over ``--stream_frames``
+   frames (one run of each, interleaved twice, best of the two);
+3. ``--official DIR`` (the authors' repository, ``DIR/model/backbone.py``): their ``Semantic``
+   network's eval forward under ``torch.no_grad`` with 1 and 2 threads on the same voxels, if
+   torch and spconv import (otherwise the reason is recorded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def _bench_train():
+    spec = importlib.util.spec_from_file_location("bench_train", REPO / "scripts" / "bench_train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _stats(times) -> dict:
+    import numpy as np
+
+    t = np.asarray(times, np.float64)
+    return {"p50_s": float(np.percentile(t, 50)), "p95_s": float(np.percentile(t, 95)), "n": int(t.size)}
+
+
+def _timed(fn, repeats: int) -> dict:
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return _stats(out)
+
+
+def model_and_frames(which: str, count: int):
+    """Config, model config and ``count`` simulated frames (bench_train's frame and configs)."""
+    from sfpnet_jax.data import simulate_frame
+
+    bt = _bench_train()
+    voxel = 0.1 if which == "paper" else 0.2
+    config, info, model_cfg, frames, _, _, _ = bt.paper_frame_batch(which, voxel, 1, "float32")
+    frames += [simulate_frame("spinning", seed=s) for s in range(1, count)]
+    return config, info, model_cfg, frames
+
+
+def parent(which: str, args, tmp: pathlib.Path) -> dict:
+    import jax
+    import numpy as np
+
+    from sfpnet_jax.deploy import export as ex, host
+    from sfpnet_jax.model.sfpnet import SFPNet, Switches
+    from sfpnet_jax.sparse.batch import FrameVoxels, build_batch
+    from sfpnet_jax.sparse.voxelize import voxelize
+    from sfpnet_jax.train.state import init_variables
+
+    config, info, model_cfg, frames = model_and_frames(which, args.stream_frames)
+    variables = init_variables(model_cfg, 0)
+    voxel, pr = float(config.voxel_size), tuple(config.point_range) or None
+    res = {"config": which, "voxel_size": voxel, "points_per_frame": int(len(frames[0].points)),
+           "params": int(sum(np.size(x) for x in jax.tree_util.tree_leaves(variables["params"])))}
+    # the jitted model on frame 0's own batch (the library's path)
+    v = voxelize(frames[0].points, voxel, mode="mean", point_range=pr)
+    res["voxels_per_frame"] = v.num_voxels
+    batch = build_batch([FrameVoxels(v.coords, v.feats, xyz=v.xyz, inverse=v.inverse)],
+                        model_cfg.kernels_per_level(), tile=int(config.tile))
+    model = SFPNet(model_cfg)
+    apply = jax.jit(lambda var, b: model.apply(var, b, Switches.full(model_cfg.focal_level)))
+    t0 = time.perf_counter()
+    apply(variables, batch).block_until_ready()
+    res["jit_first_call_s"] = time.perf_counter() - t0
+    res["jit_model"] = _timed(lambda: apply(variables, batch).block_until_ready(), args.repeats)
+    # export (buckets sized from the frames benchmarked)
+    layout = ex.layout_of(model_cfg, int(config.tile))
+    scanned = [host.prepare(f.points, layout, voxel_size=voxel, point_range=pr) for f in frames]
+    out = tmp / which
+    t0 = time.perf_counter()
+    formats = ("jax", "onnx") if which in args.onnx else ("jax",)
+    meta = ex.export_model(out, model_cfg, variables, scanned=scanned, voxel_size=voxel,
+                           point_range=pr, class_names=info.class_names, tile=int(config.tile),
+                           formats=formats, source="random weights", log=lambda *_: None)
+    res["export_s"] = time.perf_counter() - t0
+    res["buckets"] = [{k: b[k] for k in ("name", "voxels", "points", "platforms", "bytes")} for b in meta["buckets"]]
+    np.savez(tmp / f"{which}_frames.npz", *[f.points for f in frames])
+    return res
+
+
+def child(export_dir: str, frames_file: str, repeats: int, onnx: bool) -> dict:
+    """Runs in a fresh process: the deployment runtime only."""
+    t0 = time.perf_counter()
+    import numpy as np
+
+    from sfpnet_jax.deploy import Segmenter
+    t_import = time.perf_counter() - t0
+    with np.load(frames_file) as z:
+        frames = [z[k] for k in z.files]
+    t0 = time.perf_counter()
+    seg = Segmenter.load(export_dir)
+    t_load = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    seg.segment(frames[0])
+    t_first = time.perf_counter() - t0
+    res = {"import_s": t_import, "load_deserialize_s": t_load, "first_frame_s": t_first,
+           "ready_s": t_load + t_first, "ready_with_import_s": t_import + t_load + t_first}
+    prep_times = []
+    for f in frames[:max(repeats, 1)]:
+        t0 = time.perf_counter()
+        seg.prepare(f)
+        prep_times.append(time.perf_counter() - t0)
+    res["host_prep"] = _stats(prep_times)
+    prep, bucket, inputs = seg.prepare(frames[0])
+    run = lambda: [np.asarray(x) for x in seg.run(bucket, inputs)]     # noqa: E731
+    run()
+    res["exported_program"] = _timed(run, repeats)
+    res["bucket"] = bucket.name
+    res["host_share_of_frame"] = res["host_prep"]["p50_s"] / (res["host_prep"]["p50_s"] + res["exported_program"]["p50_s"])
+    for b in seg.buckets:                       # warm every bucket before the stream
+        for f in frames:
+            p, bb, ins = seg.prepare(f)
+            if bb.name == b.name:
+                seg.run(bb, ins)[1].block_until_ready()
+                break
+    seq, stream = [], []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        a = [seg.segment(f) for f in frames]
+        seq.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        b = list(seg.segment_stream(frames))
+        stream.append(time.perf_counter() - t0)
+        assert all((x == y).all() for x, y in zip(a, b))
+    res["segment_fps"] = len(frames) / min(seq)
+    res["segment_stream_fps"] = len(frames) / min(stream)
+    res["stream_speedup"] = res["segment_stream_fps"] / res["segment_fps"]
+    res["stream_frames"] = len(frames)
+    res["flax_imported"] = sorted(m for m in sys.modules if m.split(".")[0] in ("flax", "orbax", "ml_collections"))
+    if onnx:
+        for threads in (1, 2):
+            o = Segmenter.load(export_dir, backend="onnxruntime", threads=threads)
+            orun = lambda: o.run(bucket, inputs)                         # noqa: E731
+            orun()
+            res[f"onnxruntime_{threads}t"] = _timed(orun, repeats)
+            logits = orun()[0][:prep.voxels[0]]
+            ref = np.asarray(seg.run(bucket, inputs)[0])[:prep.voxels[0]]
+            res[f"onnxruntime_{threads}t"]["max_rel_vs_jax"] = float(np.abs(logits - ref).max() / np.abs(ref).max())
+    return res
+
+
+def official_eval(official_dir: str, which: str, repeats: int) -> dict:
+    """The authors' eval forward (torch.no_grad) on the benchmark frame's voxels, 1 and 2 threads."""
+    try:
+        import torch
+        import spconv.pytorch as spconv  # noqa: F401
+    except ImportError as e:
+        return {"skipped": f"torch/spconv not importable ({e})"}
+    import numpy as np
+
+    bt = _bench_train()
+    bt._patch_official_imports()
+    sys.path.insert(0, str(pathlib.Path(official_dir).resolve()))
+    from model import backbone                                  # the user's copy of their code
+    import spconv.pytorch as spconv
+
+    from sfpnet_jax.sparse.voxelize import voxelize
+
+    config, info, mc, frames = model_and_frames(which, 1)
+    v = voxelize(frames[0].points, float(config.voxel_size), mode="mean",
+                 point_range=tuple(config.point_range) or None)
+    coords = np.concatenate([np.zeros((v.num_voxels, 1), np.int64), v.coords.astype(np.int64)], 1)
+    coords[:, 1:] -= coords[:, 1:].min(0)
+    net = backbone.Semantic(
+        input_c=mc.input_c, m=mc.m, classes=mc.classes, block_reps=mc.block_reps, layers=list(mc.layers),
+        focal_r=[list(x) for x in mc.focal_r], focal_th=[list(x) for x in mc.focal_th],
+        focal_h=[list(x) for x in mc.focal_h], drop_path_rate=mc.drop_path_rate,
+        unet_layers=list(mc.unet_layers)).eval()
+    idx = torch.from_numpy(coords.astype(np.int32))
+    shape = (coords[:, 1:].max(0) + 1).tolist()
+    f_t = torch.from_numpy(v.feats)
+    xyz = torch.from_numpy(v.xyz.copy())
+    ids = torch.zeros(v.num_voxels, dtype=torch.long)
+    out = {"torch": torch.__version__}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        with torch.no_grad():
+            fwd = lambda: net(spconv.SparseConvTensor(f_t, idx, shape, 1), xyz, ids)  # noqa: E731
+            fwd()
+            out[f"eval_forward_{threads}t"] = _timed(fwd, repeats)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--configs", default="default,paper")
+    ap.add_argument("--repeats", type=int, default=10, help="timed calls per measurement (paper: min(repeats, 5))")
+    ap.add_argument("--stream_frames", type=int, default=50, help="frames of the stream (paper: min(this, 8))")
+    ap.add_argument("--onnx", default="default", help="configs also exported and timed as ONNX")
+    ap.add_argument("--official", default=None, help="the authors' repository (DIR/model/backbone.py)")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--_child", nargs=3, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args._child:
+        export_dir, frames_file, repeats = args._child
+        onnx = (pathlib.Path(export_dir) / "bucket_0.onnx").exists()
+        print("RESULT " + json.dumps(child(export_dir, frames_file, int(repeats), onnx)))
+        return 0
+    args.onnx = [c for c in args.onnx.split(",") if c]
+    import platform
+
+    results = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+               "configs": []}
+    try:
+        results["cpu_model"] = next(line.split(":", 1)[1].strip() for line in
+                                    open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = pathlib.Path(tmp)
+        for which in args.configs.split(","):
+            reps = min(args.repeats, 5) if which == "paper" else args.repeats
+            frames = min(args.stream_frames, 8) if which == "paper" else args.stream_frames
+            sub = argparse.Namespace(**{**vars(args), "repeats": reps, "stream_frames": frames})
+            res = parent(which, sub, tmp)
+            r = subprocess.run([sys.executable, __file__, "--_child", str(tmp / which),
+                                str(tmp / f"{which}_frames.npz"), str(reps)],
+                               capture_output=True, text=True, cwd=REPO)
+            line = next((x for x in r.stdout.splitlines() if x.startswith("RESULT ")), None)
+            if line is None:
+                raise SystemExit(f"runtime child failed:\n{r.stderr[-3000:]}")
+            res["runtime"] = json.loads(line[len("RESULT "):])
+            if args.official:
+                res["official"] = official_eval(args.official, which, reps)
+            else:
+                res["official"] = {"skipped": "no --official DIR given"}
+            results["configs"].append(res)
+            print(json.dumps(res, indent=1), flush=True)
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(results, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
