@@ -13,7 +13,9 @@ spinning frame at 0.2 m; ``paper``: the paper configuration at 0.1 m, bench_trai
    the export (``sfpnet_jax.deploy.export.export_model``; buckets from the frames used) and,
    for configs in ``--onnx``, the ONNX export;
 2. a fresh process that imports only the runtime (``sfpnet_jax.deploy``: no Flax): import,
-   ``Segmenter.load`` (deserialize) and the first ``segment`` (= ready time); p50/p95 per frame
+   ``Segmenter.load`` (deserialize) and the first ``segment`` (= ready time), once with an empty
+   compile cache (``runtime_cold_start``: XLA compiles) and once more in a new process with the
+   cache that the first start filled (``runtime``); there also p50/p95 per frame
    of host preparation (voxelize, tables, padding) and of the exported program; onnxruntime with
    1 and 2 threads; frames/s of ``segment_stream`` vs ``segment`` over ``--stream_frames``
    frames (one run of each, interleaved twice, best of the two);
@@ -114,8 +116,8 @@ def parent(which: str, args, tmp: pathlib.Path) -> dict:
     return res
 
 
-def child(export_dir: str, frames_file: str, repeats: int, onnx: bool) -> dict:
-    """Runs in a fresh process: the deployment runtime only."""
+def child(export_dir: str, frames_file: str, repeats: int, onnx: bool, full: bool = True) -> dict:
+    """Runs in a fresh process: the deployment runtime only (``full=False``: start-up only)."""
     t0 = time.perf_counter()
     import numpy as np
 
@@ -131,6 +133,8 @@ def child(export_dir: str, frames_file: str, repeats: int, onnx: bool) -> dict:
     t_first = time.perf_counter() - t0
     res = {"import_s": t_import, "load_deserialize_s": t_load, "first_frame_s": t_first,
            "ready_s": t_load + t_first, "ready_with_import_s": t_import + t_load + t_first}
+    if not full:
+        return res
     prep_times = []
     for f in frames[:max(repeats, 1)]:
         t0 = time.perf_counter()
@@ -230,7 +234,8 @@ def main(argv=None) -> int:
     if args._child:
         export_dir, frames_file, repeats = args._child
         onnx = (pathlib.Path(export_dir) / "bucket_0.onnx").exists()
-        print("RESULT " + json.dumps(child(export_dir, frames_file, int(repeats), onnx)))
+        full = int(repeats) > 0
+        print("RESULT " + json.dumps(child(export_dir, frames_file, abs(int(repeats)), onnx, full)))
         return 0
     args.onnx = [c for c in args.onnx.split(",") if c]
     import platform
@@ -249,13 +254,15 @@ def main(argv=None) -> int:
             frames = min(args.stream_frames, 8) if which == "paper" else args.stream_frames
             sub = argparse.Namespace(**{**vars(args), "repeats": reps, "stream_frames": frames})
             res = parent(which, sub, tmp)
-            r = subprocess.run([sys.executable, __file__, "--_child", str(tmp / which),
-                                str(tmp / f"{which}_frames.npz"), str(reps)],
-                               capture_output=True, text=True, cwd=REPO)
-            line = next((x for x in r.stdout.splitlines() if x.startswith("RESULT ")), None)
-            if line is None:
-                raise SystemExit(f"runtime child failed:\n{r.stderr[-3000:]}")
-            res["runtime"] = json.loads(line[len("RESULT "):])
+            # first start: compiles and fills DIR/xla_cache; second start: from the cache
+            for key, n in (("runtime_cold_start", -reps), ("runtime", reps)):
+                r = subprocess.run([sys.executable, __file__, "--_child", str(tmp / which),
+                                    str(tmp / f"{which}_frames.npz"), str(n)],
+                                   capture_output=True, text=True, cwd=REPO)
+                line = next((x for x in r.stdout.splitlines() if x.startswith("RESULT ")), None)
+                if line is None:
+                    raise SystemExit(f"runtime child failed:\n{r.stderr[-3000:]}")
+                res[key] = json.loads(line[len("RESULT "):])
             if args.official:
                 res["official"] = official_eval(args.official, which, reps)
             else:

@@ -257,3 +257,40 @@ def test_onnx_export_matches_the_jax_program(exported, tmp_path):
         np.testing.assert_array_equal(ort_seg.segment(points), labels[:prep.num_points])
     with pytest.raises(ExportError, match=r"bucket b\d_\d+ has no ONNX model"):
         Segmenter.load(exported[0], backend="onnxruntime")
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--tta=4"], r"--tta=4: test-time augmentation is not part of the exported program"),
+    (["--format=tflite"], r"--format: choose from jax, onnx, got tflite"),
+    (["--format=onnx"], r"--format must include jax"),
+    (["--capacities=12k"], r"--capacities must be integers, got 12k"),
+    (["--platforms=cpu,metal"], r"--platforms: unknown platform 'metal'"),
+])
+def test_export_command_rejects_unsupported_flags(argv, match, tmp_path):
+    from experiments import export as export_cmd
+
+    with pytest.raises(UserInputError, match=match):
+        export_cmd.main(["--checkpoint=/nonexistent", f"--out={tmp_path}", *argv])
+
+
+@pytest.mark.slow
+def test_export_and_predict_commands_write_the_checkpoints_files(tmp_path):
+    from experiments import export as export_cmd, predict
+    from sfpnet_jax.model.official import save_converted
+
+    cfg = CFG.replace(input_c=4, classes=12)
+    save_converted(tmp_path / "ck", cfg, _randomized(init_variables(cfg, 0)))
+    data = ["--dataset=synthetic", "--config.voxel_size=0.4"]
+    assert export_cmd.main([f"--checkpoint={tmp_path / 'ck'}", *data, "--scan_frames=4",
+                            f"--out={tmp_path / 'exp'}", "--noprecompile"]) == 0
+    meta = json.loads((tmp_path / "exp" / "meta.json").read_text())
+    assert meta["dataset"] == "synthetic" and meta["label_maps"]["learning_map_inv"]
+    common = ["--split=val", "--max_frames=3"]
+    assert predict.main([f"--checkpoint={tmp_path / 'ck'}", *data, *common, f"--out={tmp_path / 'a'}"]) == 0
+    assert predict.main([f"--exported={tmp_path / 'exp'}", *common, f"--out={tmp_path / 'b'}"]) == 0
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*.label"))
+    assert len(files) == 3
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    with pytest.raises(UserInputError, match=r"--exported takes the model from the export folder; drop --checkpoint"):
+        predict.main([f"--exported={tmp_path / 'exp'}", f"--checkpoint={tmp_path / 'ck'}", f"--out={tmp_path / 'c'}"])
