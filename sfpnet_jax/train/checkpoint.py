@@ -1,11 +1,11 @@
-"""Checkpointing on top of ``orbax.checkpoint`` (written against orbax 0.12).
+"""Checkpointing on top of ``orbax.checkpoint`` (>= 0.11.14, tested with 0.11.36).
 
 :class:`CheckpointManager` wraps one ``orbax.checkpoint.CheckpointManager`` over
 ``<workdir>/checkpoints/<step>/`` and configures it with orbax's own options:
 
 * **retention**: ``CheckpointManagerOptions(preservation_policy=AnyPreservationPolicy(
   [LatestN(n=max_to_keep), BestN(n=1, get_metric_fn=..., keep_checkpoints_without_metrics=False)]))``
-  (orbax 0.12's replacement for the deprecated ``max_to_keep``/``keep_checkpoints_without_metrics``
+  (orbax's replacement for the deprecated ``max_to_keep``/``keep_checkpoints_without_metrics``
   fields): the last ``max_to_keep`` checkpoints AND the best one by a validation metric (default
   ``miou``, higher is better). ``best_fn``/``best_mode`` are set too, so orbax writes each step's
   metrics next to it and "best" survives restarts. Orbax decides from the saved metrics, so with
