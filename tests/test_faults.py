@@ -395,6 +395,10 @@ def test_shapes_agreed_once_per_window(bad_root):
     assert len(out) == 7 and st.agreements == len(seen) == 3        # windows 3 + 3 + 1; before: 7
     for window in (out[:3], out[3:6]):
         assert len({shape_signature(b) for b in window}) == 1       # one agreed shape per window
+    st = ShapeStabilizer(255, agree=agree, agree_every=3)
+    taken = iter(raw)
+    assert len(list(st.stabilized(taken, warmup=3, limit=4))) == 4
+    assert len(list(taken)) == 3          # a window never reads past the batches that will be used
     plain = ShapeStabilizer(255)
     assert [shape_signature(b) for b in plain.stabilized(iter(raw), warmup=3)][:3] == \
         [shape_signature(b) for b in out[:3]]

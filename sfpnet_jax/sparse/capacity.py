@@ -242,11 +242,13 @@ class ShapeStabilizer:
             self.template = self.agree(self.template)
             self.agreements += 1
 
-    def stabilized(self, batches: Iterable, warmup: int = 0) -> Iterator:
+    def stabilized(self, batches: Iterable, warmup: int = 0, limit: int | None = None) -> Iterator:
         """Yield ``batches`` re-padded; the first ``warmup`` are read ahead to size the
         template, so that the common case compiles once. With ``agree``, batches are read in
         windows (the first ``warmup`` long, then ``agree_every``, default ``max(warmup, 1)``)
-        and the template is agreed once per window."""
+        and the template is agreed once per window; ``limit``: the number of batches that will
+        be used (a window never reads past it, so batches nobody takes cannot grow the shapes
+        and cost a compilation)."""
         it = iter(batches)
         if self.agree is None:
             head = list(itertools.islice(it, warmup))
@@ -257,10 +259,12 @@ class ShapeStabilizer:
             return
         every = max(1, int(self.agree_every or warmup or 1))
         size = warmup or every
-        while True:
-            window = list(itertools.islice(it, size))
+        left = math.inf if limit is None else int(limit)
+        while left > 0:
+            window = list(itertools.islice(it, int(min(size, left))))
             if not window:
                 return
+            left -= len(window)
             for b in window:
                 self.observe(b[0] if isinstance(b, tuple) else b)
             self._agree()

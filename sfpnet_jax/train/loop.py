@@ -247,13 +247,15 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     shard, num_shards, local_devices = process_shard(mesh)
     raw = train_batches(train_ds, config, model_cfg, local_devices, start, shard=shard, num_shards=num_shards,
                         skips=skips)
-    batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), spe))
+    end = num_steps if stop_after is None else min(num_steps, start + stop_after)
+    # across processes the padded shapes are agreed once per read-ahead window, not per step
+    batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), spe),
+                                   limit=end - start if stabilize.agree is not None else None)
     writer = (MetricWriter(str(workdir), resume_step=start, tensorboard=not stacked) if main
               else _NoWriter())
     log_every = int(config.log_every_steps)
     bar = ProgressBar(num_steps, start_step=start, print_every=log_every,
                       stream=io.StringIO() if quiet else None)
-    end = num_steps if stop_after is None else min(num_steps, start + stop_after)
     final_loss = np.full(num_entries, np.nan)
     best: dict = {"miou": float("nan")}
     last_eval = None
