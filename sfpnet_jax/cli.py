@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import platform
+import signal
 import sys
 from typing import Callable, Mapping, Sequence, TextIO
 
@@ -198,4 +199,24 @@ def app_run(main: Callable[[list[str]], int | None]) -> None:
         logging.set_verbosity(logging.WARNING)
         return argv
 
-    app.run(lambda argv: run(lambda: main(argv[1:])), flags_parser=flags_parser)
+    def interruptible(argv: list[str]) -> int:
+        # SIGTERM (a scheduler, ``kill``, ``timeout``) takes the same way out as Ctrl-C: the
+        # ``finally`` blocks close the data pipeline (its workers ignore both signals and are
+        # stopped by it, so no shared memory leaks) and the checkpoint manager (the last
+        # complete checkpoint stays; a save in flight never replaces it half-written)
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+        try:
+            return run(lambda: main(argv[1:]))
+        except KeyboardInterrupt:
+            sys.stderr.write("\ninterrupted: stopped cleanly; rerun the same command to resume from the "
+                             "last checkpoint\n")
+            return INTERRUPTED_EXIT_CODE
+
+    app.run(interruptible, flags_parser=flags_parser)
+
+
+INTERRUPTED_EXIT_CODE = 130
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")

@@ -20,6 +20,7 @@ the parent records it in the :class:`~sfpnet_jax.data.base.SkipLog` given as ``s
 from __future__ import annotations
 
 import dataclasses
+import signal
 from typing import Any, Iterator, NamedTuple, Sequence
 
 import grain
@@ -218,6 +219,15 @@ def _record(packed: PackedBatch, skips: SkipLog | None) -> SparseBatch:
     return packed.batch
 
 
+def _ignore_interrupts(*_worker_info) -> None:
+    """grain worker set-up: SIGINT and SIGTERM are the parent's to handle. Ctrl-C (and a
+    SIGTERM sent to the whole process group) would otherwise kill the workers with batches in
+    shared memory that nobody unlinks ("leaked shared_memory objects"); the parent instead
+    closes the pipeline, which stops the workers cleanly (:func:`_iterate`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def _prefetch(ds, workers: int, config, read_ahead: int | None = None):
     """``ds`` as an iterator, in ``workers`` grain processes. ``read_ahead`` bounds the elements
     each process computes ahead in its threads (needed for the endless training dataset: grain's
@@ -227,8 +237,22 @@ def _prefetch(ds, workers: int, config, read_ahead: int | None = None):
     it = ds.to_iter_dataset(options)
     if workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
-                                                         per_worker_buffer_size=int(config.prefetch)))
+                                                         per_worker_buffer_size=int(config.prefetch)),
+                            worker_init_fn=_ignore_interrupts)
     return it
+
+
+def _iterate(ds) -> Iterator:
+    """The elements of a grain dataset; when the consumer stops early (``close()`` of the
+    generator, an exception, Ctrl-C), the iterator is closed, which stops its worker
+    processes and unlinks the shared memory of the batches still in flight."""
+    it = iter(ds)
+    try:
+        yield from it
+    finally:
+        close = getattr(it, "close", None)
+        if close is not None:
+            close()
 
 
 def policy_from_config(config) -> CapacityPolicy:
@@ -317,7 +341,7 @@ def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, st
     ds = grain.MapDataset.range(int(start_step), _ENDLESS).map(element)
     it = _prefetch(ds, config.num_workers if num_workers is None else num_workers, config,
                    read_ahead=max(2, int(config.prefetch)))
-    for packed in it:
+    for packed in _iterate(it):
         yield _record(packed, skips)
 
 
@@ -345,7 +369,7 @@ def eval_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, vot
     ds = src.random_map(FrameTransform(aug, vox, flip), seed=int(config.seed) + 7919 * vote)
     ds = ds.batch(config.batch_size, drop_remainder=False, batch_fn=list).map(pack)
     it = _prefetch(ds, config.num_workers if num_workers is None else num_workers, config)
-    for packed in it:
+    for packed in _iterate(it):
         yield _record(packed, skips), list(packed.indices)
 
 
