@@ -4,7 +4,7 @@ for each conv lowering and remat choice, on simulated frames of ~30k, ~75k and ~
 accelerator.
 
     python scripts/bench_memory.py [--points 30k:1,75k:1,115k:1,115k:2] [--impls scan,chunked,flat]
-                                   [--remat none] [--chunk-mb 256] [--config paper|default]
+                                   [--remat none] [--chunk-mb 64] [--config paper|default]
                                    [--run-cpu [--steps 3]] [--official DIR] [--json PATH]
 
 Every point (frame size x frames per step x lowering x remat) is compiled in its own subprocess
@@ -119,6 +119,38 @@ def _nbytes(tree) -> int:
     return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree)))
 
 
+def residual_bytes(model_cfg, state, host, switches) -> dict:
+    """What reverse-mode autodiff keeps for the backward pass of the model's training forward
+    (``jax._src.ad_checkpoint.saved_residuals``, traced on shapes only): bytes of the
+    activations saved (``saved``) and of saved values that are the step's own inputs
+    (parameters, the batch and its rulebooks: ``inputs``). Independent of how a backend
+    schedules the program, so it shows rematerialisation's effect even where XLA:CPU's
+    temporaries do not."""
+    import jax
+    import numpy as np
+    from jax._src.ad_checkpoint import saved_residuals
+
+    from sfpnet_jax.model.sfpnet import SFPNet
+
+    model = SFPNet(model_cfg.replace(bn_axis_name=None))   # one device: no statistics all-reduce
+    sds = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
+    params = jax.tree_util.tree_map(sds, state.params)
+    stats = jax.tree_util.tree_map(sds, state.batch_stats)
+    batch0 = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), host)
+
+    def forward(params, stats, batch):
+        logits, _ = model.apply({"params": params, "batch_stats": stats}, batch, switches,
+                                train=True, rngs={"dropout": jax.random.PRNGKey(0)},
+                                mutable=["batch_stats"])
+        return logits.sum()
+
+    res = saved_residuals(forward, params, stats, batch0)
+    size = lambda a: int(np.prod(a.shape)) * a.dtype.itemsize
+    inputs = sum(size(a) for a, src in res if src.startswith("from the argument"))
+    return {"saved_residual_bytes": sum(size(a) for a, _ in res) - inputs,
+            "saved_input_bytes": inputs, "saved_residual_count": len(res)}
+
+
 def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str, chunk_mb: int,
                   dtype: str, run_steps: int) -> dict:
     """In a subprocess: compile (and with ``run_steps`` > 0 run) one training step."""
@@ -157,6 +189,9 @@ def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str
     else:
         state = jax.eval_shape(lambda: create_train_state(model_cfg, optimizer, 0))
         args = (state, host, key, sw)
+    t0 = time.perf_counter()
+    out.update(residual_bytes(model_cfg, state, host, sw))
+    out["residuals_trace_s"] = time.perf_counter() - t0
     out["state_bytes"] = _nbytes(state)
     out["batch_bytes"] = _nbytes(host)
     t0 = time.perf_counter()
@@ -266,8 +301,8 @@ def print_tables(points: list[dict], fits: list[dict], official: list[dict]) -> 
     scan_temp = {(r["size"], r["frames_per_step"], r["remat"]): r["temp_bytes"]
                  for r in points if r.get("impl") == "scan" and "temp_bytes" in r}
     print("\n| frames | voxels | lowering | remat | args GB | out GB | aliased GB | temps GB | peak GB "
-          "| temp B/voxel | temps / scan | compile s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| temp B/voxel | temps / scan | saved activations GB | compile s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in points:
         if "error" in r:
             print(f"| {r.get('frames_per_step')} x {r.get('size')} | - | {r.get('impl')} | {r.get('remat')} "
@@ -278,7 +313,7 @@ def print_tables(points: list[dict], fits: list[dict], official: list[dict]) -> 
         print(f"| {r['frames_per_step']} x {r['size']} | {r['voxels']:,} | {r['impl']} | {r['remat']} "
               f"| {_gb(r['argument_bytes'])} | {_gb(r['output_bytes'])} | {_gb(r['alias_bytes'])} "
               f"| {_gb(r['temp_bytes'])} | {_gb(r['peak_bytes'])} | {r['temp_bytes_per_voxel']:,.0f} "
-              f"| {ratio} | {r['compile_s']:.0f} |")
+              f"| {ratio} | {_gb(r.get('saved_residual_bytes'))} | {r['compile_s']:.0f} |")
     ran = [r for r in points if "step_s_median" in r]
     if ran:
         print("\n| frames | lowering | remat | step s | RSS HWM after compile GB | steady-state RSS HWM GB "
@@ -315,7 +350,7 @@ def main(argv=None) -> int:
                          f"default {DEFAULT_POINTS})")
     ap.add_argument("--impls", default="scan,chunked,flat", help=f"lowerings ({', '.join(IMPLS)})")
     ap.add_argument("--remat", default="none", help=f"remat choices ({', '.join(REMATS)})")
-    ap.add_argument("--chunk-mb", type=int, default=256, help="conv_chunk_bytes in MiB (chunked lowerings)")
+    ap.add_argument("--chunk-mb", type=int, default=64, help="conv_chunk_bytes in MiB (chunked lowerings)")
     ap.add_argument("--config", default="paper", choices=("paper", "default"),
                     help="paper configuration (default) or the small default one (quick checks)")
     ap.add_argument("--dtype", default="float32", help="compute dtype: float32 or bfloat16")

@@ -70,7 +70,7 @@ class SFPNetConfig:
     # if set, else "scan" on CPU and "accelerator" on GPU/TPU; or "scan", "flat", "chunked",
     # "grouped", "accelerator") and the bound on one chunk's temporaries of the chunked lowerings.
     conv_impl: str = "auto"
-    conv_chunk_bytes: int = 256 << 20
+    conv_chunk_bytes: int = 64 << 20
     # Runtime: rematerialisation in the backward pass ("none"; "block": every residual block and
     # SFP block recomputes its forward from its input; "level": every residual stack and SFP block
     # of a U-Net level does). Same results, less memory, more time.

@@ -17,7 +17,7 @@ The core is :func:`sparse_conv`, one gather -> matmul -> scatter per rulebook ti
 * ``"chunked"`` (default on GPU/TPU, alias ``"accelerator"``): a custom VJP whose residuals are
   only the conv's inputs; forward and backward run a ``lax.scan`` over chunks of tiles, each a
   flat gather -> batched matmul (per-tile weights ``w[kernel]`` of the chunk only) ->
-  scatter-add, with a chunk's temporaries bounded by ``chunk_bytes`` (default 256 MiB); the
+  scatter-add, with a chunk's temporaries bounded by ``chunk_bytes`` (default 64 MiB); the
   backward recomputes each chunk's gathers and produces dx and dW.
 * ``"grouped"``: ``"chunked"`` with the per-tile weight copies replaced by
   ``jax.lax.ragged_dot`` over the chunk's tiles sorted by kernel offset (each offset's weight
@@ -47,8 +47,9 @@ IMPLS: tuple[str, ...] = ("scan", "flat", "chunked", "grouped", "accelerator", "
 ENV_IMPL = "SFPNET_CONV_IMPL"
 # What "accelerator" (and "auto" off CPU) means: the chunked custom-VJP lowering.
 ACCELERATOR_IMPL = "chunked"
-# Bound on one chunk's temporaries in the chunked / grouped lowerings.
-DEFAULT_CHUNK_BYTES = 256 << 20
+# Bound on one chunk's working set in the chunked / grouped lowerings (measured, paper step at 32.5k
+# voxels: 256 MiB chunks cost 1.1 GB more temporaries than 64 MiB ones; see docs/memory.md).
+DEFAULT_CHUNK_BYTES = 64 << 20
 
 
 class ConvImplError(UserInputError):
