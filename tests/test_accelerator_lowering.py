@@ -235,3 +235,29 @@ def test_environment_variable_reaches_the_conv(monkeypatch):
     monkeypatch.setenv(ops.ENV_IMPL, "flat")
     text = str(jax.make_jaxpr(lambda x, w: ops.subm_conv(x, w, rb, spec))(x, w))
     assert "custom_vjp_call" not in text
+
+
+def test_bench_memory_points_and_batch_fit():
+    """scripts/bench_memory.py: argument parsing and the extrapolated largest batch."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "bench_memory.py"
+    spec = importlib.util.spec_from_file_location("bench_memory", path)
+    bm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bm)
+    assert bm.parse_points("30k:1, 115k:2,75k") == [("30k", 1), ("115k", 2), ("75k", 1)]
+    for bad in ("40k:1", "30k:x", "30k:0", ""):
+        with pytest.raises(bm.BenchArgumentError):
+            bm.parse_points(bad)
+    with pytest.raises(bm.BenchArgumentError, match="--impls"):
+        bm.parse_choices("scan,cuda", bm.IMPLS, "--impls")
+    assert bm.main(["--points", "99k:1"]) == 2
+    gb = 1e9
+    rows = [{"frames_per_step": b, "peak_bytes": 2 * gb + 9 * gb * b, "state_bytes": 1.3 * gb}
+            for b in (1, 2)]
+    fit = bm.fit_batches(rows)
+    assert fit["max_batch"] == {"80GB": 8, "141GB": 15}          # (80 - 2) / 9, (141 - 2) / 9
+    assert abs(fit["bytes_per_frame"] - 9 * gb) < 1 and abs(fit["intercept_bytes"] - 2 * gb) < 1
+    one = bm.fit_batches(rows[:1])                                 # state fixed, the rest scales
+    assert one["intercept_bytes"] == 1.3 * gb and one["max_batch"]["80GB"] == 8
