@@ -169,13 +169,17 @@ def child(export_dir: str, frames_file: str, repeats: int, onnx: bool, full: boo
     res["flax_imported"] = sorted(m for m in sys.modules if m.split(".")[0] in ("flax", "orbax", "ml_collections"))
     if onnx:
         for threads in (1, 2):
-            o = Segmenter.load(export_dir, backend="onnxruntime", threads=threads)
+            o = Segmenter.load(export_dir, backend="onnxruntime", threads=threads,
+                               allow_inexact_threads=True)
             orun = lambda: o.run(bucket, inputs)                         # noqa: E731
             orun()
             res[f"onnxruntime_{threads}t"] = _timed(orun, repeats)
             logits = orun()[0][:prep.voxels[0]]
             ref = np.asarray(seg.run(bucket, inputs)[0])[:prep.voxels[0]]
             res[f"onnxruntime_{threads}t"]["max_rel_vs_jax"] = float(np.abs(logits - ref).max() / np.abs(ref).max())
+            labels = orun()[1][:prep.num_points]
+            ref_labels = np.asarray(seg.run(bucket, inputs)[1])[:prep.num_points]
+            res[f"onnxruntime_{threads}t"]["labels_equal"] = float((labels == ref_labels).mean())
     return res
 
 

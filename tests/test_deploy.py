@@ -255,6 +255,8 @@ def test_onnx_export_matches_the_jax_program(exported, tmp_path):
         same = (labels[:prep.num_points] == want_labels[:prep.num_points]).mean()
         assert same >= 0.999, same
         np.testing.assert_array_equal(ort_seg.segment(points), labels[:prep.num_points])
+    with pytest.raises(UserInputError, match=r"threads=2: onnxruntime with more than one thread"):
+        Segmenter.load(tmp_path, backend="onnxruntime", threads=2)
     with pytest.raises(ExportError, match=r"bucket b\d_\d+ has no ONNX model"):
         Segmenter.load(exported[0], backend="onnxruntime")
 

@@ -93,12 +93,16 @@ class Segmenter:
 
     @classmethod
     def load(cls, path: str | pathlib.Path, *, backend: str = "jax",
-             threads: int | None = None, compile_cache: str | bool = True) -> "Segmenter":
+             threads: int = 1, compile_cache: str | bool = True,
+             allow_inexact_threads: bool = False) -> "Segmenter":
         """Read ``meta.json`` and deserialize every bucket's program (:class:`ExportError`
         naming the file when anything is missing, truncated or of another version).
 
         ``backend="onnxruntime"`` runs the ``bucket_<i>.onnx`` models instead (exported with
-        ``--format=jax,onnx``) on onnxruntime's CPU provider with ``threads`` intra-op threads.
+        ``--format=jax,onnx``) on onnxruntime's CPU provider with ``threads`` intra-op threads:
+        1 only, unless ``allow_inexact_threads`` (measured with onnxruntime 1.32 on the default
+        model: 2 threads gave logits 1.4e-2 relative off the jax program, 1 thread 2.7e-7;
+        docs/deploy.md).
 
         ``compile_cache``: XLA compiles each bucket's program on its first call (tens of seconds
         for the paper configuration); with ``True`` (default) the compiled programs are kept in
@@ -109,6 +113,10 @@ class Segmenter:
         root = pathlib.Path(path)
         meta = _read_meta(root)
         if backend == "onnxruntime":
+            if int(threads) != 1 and not allow_inexact_threads:
+                raise UserInputError(f"threads={threads}: onnxruntime with more than one thread gave "
+                                     "wrong logits for this model (1.4e-2 relative, measured); use "
+                                     "threads=1 (or allow_inexact_threads=True to measure it)")
             seg = cls._load_onnx(root, meta, threads)
             seg.load_seconds = time.perf_counter() - t0
             return seg
