@@ -402,3 +402,22 @@ def test_shapes_agreed_once_per_window(bad_root):
     plain = ShapeStabilizer(255)
     assert [shape_signature(b) for b in plain.stabilized(iter(raw), warmup=3)][:3] == \
         [shape_signature(b) for b in out[:3]]
+
+
+@pytest.mark.slow          # a whole (tiny) training run with validation
+def test_train_command_skips_and_reports_bad_frames(bad_root, tmp_path, capsys):
+    from experiments import train
+
+    root, bad = bad_root
+    argv = ["--dataset=synthetic", f"--data_root={root}", f"--workdir={tmp_path / 'w'}",
+            "--config.dataset_kwargs.on_bad_frame=skip", "--config.num_train_steps=2",
+            "--config.batch_size=2", "--config.model.m=8", "--config.model.layers=(8,12,16)",
+            "--config.model.unet_layers=(1,2,3)", "--config.model.block_reps=1", "--config.num_workers=1",
+            "--config.voxel_size=0.4", "--config.shape_warmup_batches=1", "--config.eval_every_epochs=100"]
+    assert train.main(argv) == 0
+    out = capsys.readouterr().out
+    train_ds = SyntheticDataset(root=str(root), split="train")
+    val_ds = SyntheticDataset(root=str(root), split="val")
+    assert "bad frames" in out and "skipped 2 bad frame(s)" in out, out      # the val frame and the train one
+    assert val_ds._item_path(val_ds._items[bad["val"][0]]) in out
+    assert train_ds._item_path(train_ds._items[bad["train"][0]]) in out
