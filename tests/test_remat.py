@@ -76,6 +76,10 @@ def test_model_config_selects_the_chunked_lowering(setup):
 
 
 def test_bad_runtime_choices_are_user_errors():
+    from sfpnet_jax.model.config import CONV_IMPLS
+    from sfpnet_jax.sparse.ops import IMPLS
+
+    assert CONV_IMPLS == IMPLS
     with pytest.raises(UserInputError, match="remat"):
         SFPNetConfig(remat="all")
     with pytest.raises(UserInputError, match="conv_impl"):

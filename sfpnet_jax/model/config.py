@@ -18,6 +18,9 @@ def _per_level(v, n: int) -> tuple:
 
 
 REMAT_CHOICES = ("none", "block", "level")
+# The lowerings of sfpnet_jax.sparse.ops.IMPLS (named here so that the config imports without
+# JAX/Flax, as the deployment runtime needs; a test keeps the two equal).
+CONV_IMPLS = ("scan", "flat", "chunked", "grouped", "accelerator", "auto")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,10 +81,9 @@ class SFPNetConfig:
 
     def __post_init__(self):
         from sfpnet_jax.errors import UserInputError
-        from sfpnet_jax.sparse.ops import IMPLS
 
-        if self.conv_impl not in IMPLS:
-            raise UserInputError(f"model config conv_impl must be one of {', '.join(IMPLS)}; "
+        if self.conv_impl not in CONV_IMPLS:
+            raise UserInputError(f"model config conv_impl must be one of {', '.join(CONV_IMPLS)}; "
                                  f"got {self.conv_impl!r}")
         if self.remat not in REMAT_CHOICES:
             raise UserInputError(f"model config remat must be one of {', '.join(REMAT_CHOICES)}; "

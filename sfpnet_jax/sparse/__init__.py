@@ -36,7 +36,8 @@ _SOURCES = {
     **dict.fromkeys(("BatchNorm", "DownConv3d", "LayerNorm", "SubMConv3d", "UpConv3d",
                      "masked_moments", "torch_bias_init", "torch_default_init"), "nn"),
     **dict.fromkeys(("Rulebook", "batch_norm", "broadcast_segments", "down_conv", "layer_norm",
-                     "pointwise_conv", "segment_mean", "sparse_conv", "subm_conv", "up_conv"), "ops"),
+                     "pointwise_conv", "segment_mean", "sparse_conv", "subm_conv", "up_conv",
+                     "resolve_impl", "ConvImplError"), "ops"),
 }
 
 
@@ -62,6 +63,7 @@ __all__ = [
     # device: operators
     "ops", "tables", "Rulebook", "sparse_conv", "subm_conv", "pointwise_conv", "down_conv",
     "up_conv", "batch_norm", "layer_norm", "segment_mean", "broadcast_segments",
+    "resolve_impl", "ConvImplError",
     # device: Flax layers
     "SubMConv3d", "DownConv3d", "UpConv3d", "BatchNorm", "LayerNorm", "masked_moments",
     "torch_default_init", "torch_bias_init",
