@@ -45,6 +45,7 @@ from absl import flags
 
 from experiments import common, variants
 from sfpnet_jax.cli import UsageError
+from sfpnet_jax.data import SkipLog
 from sfpnet_jax.train.config import jsonable
 from sfpnet_jax.train.evaluator import Evaluator
 from sfpnet_jax.train.loop import train_and_evaluate
@@ -123,9 +124,10 @@ def run_ablation(config, workdir: str | pathlib.Path, *, seeds: int = 3, names: 
     t1 = time.perf_counter()
     val_ds = common.make_dataset(config, config.val_split)
     evaluator = Evaluator(config, model_cfg, mesh, vmapped=True)
+    skips = SkipLog(res.skipped_frames)
     results = evaluator.evaluate({"params": res.state.params, "batch_stats": res.state.batch_stats}, val_ds,
                                  switches=stacked_switches(entries, model_cfg.focal_level), votes=votes,
-                                 max_frames=int(config.eval_max_frames))
+                                 max_frames=int(config.eval_max_frames), skips=skips)
     t2 = time.perf_counter()
     rows = variants.summarize(entries, results, vs)
     title = (f"Ablation on {info.name} {config.val_split} ({len(val_ds)} frames), {res.steps}/{res.total_steps} "
@@ -146,6 +148,7 @@ def run_ablation(config, workdir: str | pathlib.Path, *, seeds: int = 3, names: 
         "timing_s": {"train": t1 - t0, "train_loop": res.seconds, "first_step": res.first_step_s,
                      "eval": t2 - t1, "total": t2 - t0},
         "resumed_from": res.resumed_from, "compiled_train_shapes": res.compiled_shapes, "table": table,
+        "skipped_frames": [{"path": p, "reason": r} for p, r in skips.entries],
     }
     (workdir / "ablation.json").write_text(json.dumps(jsonable(payload), indent=1))
     plot_ablation(rows, vs, model_cfg.focal_level, workdir / "ablation.png", title.split(",")[0])
@@ -156,6 +159,7 @@ def run_ablation(config, workdir: str | pathlib.Path, *, seeds: int = 3, names: 
                   + ", ".join(f"{e.name}={int(s)}" for e, s in zip(entries, res.skipped) if s))
         print(f"train {t1 - t0:.0f} s (first step {res.first_step_s:.0f} s), eval {t2 - t1:.0f} s; "
               f"wrote {workdir / 'ablation.json'} and {workdir / 'ablation.png'}")
+        print(skips.summary())
     return payload
 
 

@@ -29,6 +29,7 @@ from absl import flags
 
 from experiments import common, variants
 from sfpnet_jax.cli import UsageError
+from sfpnet_jax.data import SkipLog
 from sfpnet_jax.sparse.batch import ShapeStabilizer
 from sfpnet_jax.train.config import jsonable
 from sfpnet_jax.train.evaluator import Evaluator
@@ -107,17 +108,20 @@ def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, qu
     miou = np.zeros((len(MODELS), len(patterns), len(patterns)))
     runs = {}
     t0 = time.perf_counter()
+    skips = SkipLog()                   # frames skipped as bad, over every run and split
     for a, p in enumerate(patterns):
         if not quiet:
             print(f"\n== train on {p}: {', '.join(MODEL_LABELS[v.name] for v in MODELS)} (vmapped)", flush=True)
         t1 = time.perf_counter()
         res = train_and_evaluate(cfgs[p], workdir / f"train_{p}", entries=entries, validate=False, quiet=quiet,
                                  mesh=mesh, steps=steps, stabilizer=train_shapes)
+        for path, reason in res.skipped_frames:
+            skips.add(path, reason)
         t2 = time.perf_counter()
         variables = {"params": res.state.params, "batch_stats": res.state.batch_stats}
         for b, q in enumerate(patterns):
             results = evaluator.evaluate(variables, val[q], switches=switches,
-                                         max_frames=int(config.eval_max_frames))
+                                         max_frames=int(config.eval_max_frames), skips=skips)
             for v, r in enumerate(results):
                 miou[v, a, b] = 100 * r["miou"]
         runs[p] = {"steps": res.steps, "train_s": t2 - t1, "eval_s": time.perf_counter() - t2,
@@ -148,6 +152,7 @@ def run_generalize(config, workdir: str | pathlib.Path, patterns=PATTERNS, *, qu
             print(f"{k}: same-pattern mean {s['same_pattern']:.1f}, cross-pattern mean "
                   f"{s['cross_pattern'] if s['cross_pattern'] is None else round(s['cross_pattern'], 1)}")
         print(f"total {total:.0f} s; wrote {workdir / 'generalize.json'} and {workdir / 'generalize.png'}")
+        print(skips.summary())
     return payload
 
 
