@@ -11,8 +11,10 @@ Every point (frame size x frames per step x lowering x remat) is compiled in its
 (``jax.jit(step).lower(...).compile().memory_analysis()``: nothing is run, so the accelerator
 lowerings are never executed at paper size here). Reported per point: XLA's argument, output,
 aliased (donated state) and temporary bytes, the peak ``args + outputs - aliased + temps``,
-temporary bytes per voxel and the temporaries' ratio to the ``scan`` lowering's at the same
-point. Per lowering and remat choice the peak is fitted linearly in the frames per step (from
+temporary bytes per voxel, the temporaries' ratio to the ``scan`` lowering's at the same
+point, and the bytes of activations JAX's autodiff saves for the backward pass
+(``saved_residuals`` of the training forward, traced on shapes: it shows what remat changes
+whatever a backend's scheduler then makes of it). Per lowering and remat choice the peak is fitted linearly in the frames per step (from
 the measured batch sizes of the largest frame size: two or more batch sizes give the slope;
 one batch size alone gives a conservative fit in which everything but the train state scales
 with the batch) and the largest per-device batch that fits 80 GB (H100) and 141 GB (H200),
