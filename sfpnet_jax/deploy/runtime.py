@@ -101,8 +101,8 @@ class Segmenter:
         ``backend="onnxruntime"`` runs the ``bucket_<i>.onnx`` models instead (exported with
         ``--format=jax,onnx``) on onnxruntime's CPU provider with ``threads`` intra-op threads:
         1 only, unless ``allow_inexact_threads`` (measured with onnxruntime 1.32 on the default
-        model: 2 threads gave logits 1.4e-2 relative off the jax program, 1 thread 2.7e-7;
-        docs/deploy.md).
+        model: with 2 threads the logits change from run to run, 3e-7 to 1.8e-2 relative off
+        the jax program over 6 runs; 1 thread: 2.7e-7 every run; docs/deploy.md).
 
         ``compile_cache``: XLA compiles each bucket's program on its first call (tens of seconds
         for the paper configuration); with ``True`` (default) the compiled programs are kept in
@@ -115,8 +115,8 @@ class Segmenter:
         if backend == "onnxruntime":
             if int(threads) != 1 and not allow_inexact_threads:
                 raise UserInputError(f"threads={threads}: onnxruntime with more than one thread gave "
-                                     "wrong logits for this model (1.4e-2 relative, measured); use "
-                                     "threads=1 (or allow_inexact_threads=True to measure it)")
+                                     "run-to-run different logits (up to 1.8e-2 relative, measured on "
+                                     "the default model); use threads=1 (or allow_inexact_threads=True)")
             seg = cls._load_onnx(root, meta, threads)
             seg.load_seconds = time.perf_counter() - t0
             return seg
