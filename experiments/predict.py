@@ -23,7 +23,7 @@ from absl import flags
 import numpy as np
 
 from experiments import common
-from sfpnet_jax.data import SkipLog
+from sfpnet_jax.data import BadFrame, SkipLog
 from sfpnet_jax.train.evaluator import predict_frames
 
 
@@ -75,21 +75,30 @@ def predict_exported(args) -> int:
     dataset = common.make_dataset(config, args.split)
     n = len(dataset) if not args.max_frames else min(len(dataset), args.max_frames)
     out = pathlib.Path(args.out)
-    ids = [dataset.frame_ids[i] for i in range(n)]
+    skips = SkipLog.of(dataset)      # a frame skipped as bad gets no prediction file
+    ids: list[str] = []
 
     def frames():
         for i in range(n):
-            frame = dataset[i]
+            frame = dataset.read(i) if hasattr(dataset, "read") else dataset[i]
+            if isinstance(frame, BadFrame):
+                skips.add_bad(frame)
+                continue
+            ids.append(dataset.frame_ids[i])
             yield frame.path or frame.frame_id, frame.points
 
-    for frame_id, labels in zip(ids, seg.segment_stream(frames())):
+    written = 0
+    for labels in seg.segment_stream(frames()):
+        frame_id = ids[written]
         if config.dataset == "nuscenes":
             write_nuscenes(out, args.split, frame_id, labels)
         else:
             dataset.write_prediction(str(out), frame_id, labels)
+        written += 1
     if config.dataset == "nuscenes":
         write_nuscenes_meta(out, args.split)
-    print(f"wrote predictions for {n} frames under {out} (exported model {args.exported})")
+    print(f"wrote predictions for {written} frames under {out} (exported model {args.exported})")
+    print(skips.summary())
     return 0
 
 
