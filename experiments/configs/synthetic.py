@@ -10,11 +10,15 @@ Recipe tuned for a short run (480 steps; each choice measured on the simulator's
   240-step one;
 * lr 2e-3 (AdamW, poly decay), 0.2 m voxels (a 32-beam scan is sparse; 0.1 m doubles the step
   time), batch 2;
-* 20 epochs of 48 frames (480 steps): with 10 the poly schedule decays before the small classes
-  are learned (45.7 val mIoU, person and traffic-sign at 0); validation every 4 epochs.
+* 20 epochs of 48 frames (480 steps): with 10 or 12 the poly schedule decays before the small
+  classes are learned (45.7 / 42.6 val mIoU, person and traffic-sign at 0); validation every 5
+  epochs (4 points of a learning curve);
+* four epochs (96 batches) read ahead to size the padded shapes: the augmented frames of later
+  epochs then fit, so the run compiles its step once (one epoch read ahead: 4 compilations, at
+  steps 0, 25, 53 and 78, ~40 s each on a 2-core CPU; ``scripts/count_shapes.py``).
 Measured: val mIoU 27.9 (unweighted, drop-path 0.1) vs 37.7 (this recipe) after 120 steps; the
-whole default run reaches 74.7 with every class > 0 in 12.1 min on a 2-core CPU (see README,
-"The default command", and ``scripts/bench_train.py --default-run``).
+whole run's time and mIoU are in docs/training.md ("The default run") and come from
+``scripts/bench_train.py --default-run``.
 """
 
 from experiments.configs import base
@@ -30,12 +34,12 @@ def get_config():
     c.model = base.model_config(m=16, layers=(16, 24, 32, 48, 48), block_reps=1, drop_path_rate=0.0)
     c.batch_size = 2
     c.num_epochs = 20
-    # Coarser capacity ladder and one epoch read ahead: the run compiles its step ~once.
+    # Coarser capacity ladder and four epochs read ahead: the run compiles its step once.
     c.capacity_growth = 1.5
-    c.shape_warmup_batches = 24
+    c.shape_warmup_batches = 96
     c.optimizer.lr = 2e-3
     c.loss.class_weight_power = 0.5
     c.checkpoint_every_steps = 50
     c.log_every_steps = 5
-    c.eval_every_epochs = 4             # 5 validations in the default run: a learning curve
+    c.eval_every_epochs = 5             # 4 validations in the default run: a learning curve
     return c
