@@ -14,9 +14,14 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 # Persistent XLA cache shared by the test processes: a program compiled by one test (or by
 # an earlier run) is not compiled again. Results are unaffected.
-jax.config.update("jax_compilation_cache_dir", os.environ.get(
-    "SFPNET_JAX_TEST_XLA_CACHE", str(REPO / ".pytest_cache" / "xla")))
+XLA_CACHE = os.environ.get("SFPNET_JAX_TEST_XLA_CACHE", str(REPO / ".pytest_cache" / "xla"))
+jax.config.update("jax_compilation_cache_dir", XLA_CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# ... and the commands and scripts that tests start as subprocesses use the same cache (the
+# commands' own default is ~/.cache/sfpnet_jax/xla; plain scripts read JAX's variables).
+os.environ["SFPNET_JAX_XLA_CACHE"] = XLA_CACHE
+os.environ["JAX_COMPILATION_CACHE_DIR"] = XLA_CACHE
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 # Commands started by tests find the huge-pages tunable already set (as a command sets it for
 # itself, sfpnet_jax.cli.use_huge_pages), so they do not restart to set it.
