@@ -268,31 +268,34 @@ def _child(cmd: list[str], timeout: float | None) -> dict:
 
 
 def fit_batches(rows: list[dict]) -> dict | None:
-    """Linear fit ``peak(b) = intercept + slope * b`` over the rows (one lowering/remat/size)
-    and the largest per-device batch under each capacity (extrapolated)."""
+    """Linear fit of the peak in the batch's voxels, ``peak = intercept + slope * voxels``,
+    over the rows (one lowering/remat/frame size), and the largest per-device batch of frames of
+    that size's mean voxel count under each capacity (extrapolated). The fit is in voxels, not
+    frames, because simulated frames of one nominal size differ (seeds 0 and 1 at "115k":
+    117,052 and 135,149 voxels) and memory follows the voxels."""
     rows = [r for r in rows if "peak_bytes" in r]
     if not rows:
         return None
+    xs = [float(r["voxels"]) for r in rows]
+    ys = [float(r["peak_bytes"]) for r in rows]
+    per_frame = sum(r["voxels"] / r["frames_per_step"] for r in rows) / len(rows)
     bs = sorted({r["frames_per_step"] for r in rows})
-    by_b = {b: max(r["peak_bytes"] for r in rows if r["frames_per_step"] == b) for b in bs}
-    if len(bs) >= 2:
-        n = len(bs)
-        mx = sum(bs) / n
-        my = sum(by_b.values()) / n
-        slope = sum((b - mx) * (by_b[b] - my) for b in bs) / sum((b - mx) ** 2 for b in bs)
+    if len(set(xs)) >= 2:
+        mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+        slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
         intercept = my - slope * mx
-        how = f"linear fit over batches {','.join(map(str, bs))}"
+        how = f"linear in voxels over batches {','.join(map(str, bs))}"
     else:
-        b = bs[0]
         state = max(r["state_bytes"] for r in rows)
-        slope = (by_b[b] - state) / b
+        slope = (ys[0] - state) / xs[0]
         intercept = state
-        how = f"one batch ({b}): all but the state ({state / 1e9:.2f} GB) assumed to scale with it"
-    fits = {}
-    for name, cap in CAPACITIES.items():
-        fits[name] = (max(0, math.floor((cap - intercept) / slope)) if slope > 0 else None)
-    return {"intercept_bytes": intercept, "bytes_per_frame": slope, "max_batch": fits,
-            "fit": how, "batches": bs, "peak_at_8_bytes": intercept + 8 * slope}
+        how = f"one batch ({bs[0]}): all but the state ({state / 1e9:.2f} GB) assumed to scale with the voxels"
+    per_frame_bytes = slope * per_frame
+    fits = {name: (max(0, math.floor((cap - intercept) / per_frame_bytes)) if per_frame_bytes > 0 else None)
+            for name, cap in CAPACITIES.items()}
+    return {"intercept_bytes": intercept, "bytes_per_voxel": slope, "voxels_per_frame": per_frame,
+            "bytes_per_frame": per_frame_bytes, "max_batch": fits, "fit": how, "batches": bs,
+            "peak_at_8_bytes": intercept + 8 * per_frame_bytes}
 
 
 def _gb(x) -> str:
@@ -312,7 +315,10 @@ def print_tables(points: list[dict], fits: list[dict], official: list[dict]) -> 
             continue
         ref = scan_temp.get((r["size"], r["frames_per_step"], r["remat"]))
         ratio = f"{r['temp_bytes'] / ref:.2f}" if ref else "-"
-        print(f"| {r['frames_per_step']} x {r['size']} | {r['voxels']:,} | {r['impl']} | {r['remat']} "
+        name = r["impl"] + (f" {r['chunk_mb']} MiB" if r["impl"] in ("chunked", "grouped", "accelerator") else "")
+        if r.get("dtype", "float32") != "float32":
+            name += f" {r['dtype']}"
+        print(f"| {r['frames_per_step']} x {r['size']} | {r['voxels']:,} | {name} | {r['remat']} "
               f"| {_gb(r['argument_bytes'])} | {_gb(r['output_bytes'])} | {_gb(r['alias_bytes'])} "
               f"| {_gb(r['temp_bytes'])} | {_gb(r['peak_bytes'])} | {r['temp_bytes_per_voxel']:,.0f} "
               f"| {ratio} | {_gb(r.get('saved_residual_bytes'))} | {r['compile_s']:.0f} |")
@@ -327,12 +333,12 @@ def print_tables(points: list[dict], fits: list[dict], official: list[dict]) -> 
                   f"| {_gb(r.get('rss_steady_hwm_bytes'))} | {_gb(r.get('device_peak_bytes'))} |")
     if fits:
         print("\nLargest per-device batch (extrapolated, state included; nominal capacity):")
-        print("| size | lowering | remat | fixed GB | GB per frame | peak at 8 frames GB "
-              "| max batch 80 GB | max batch 141 GB | fit |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("| size | lowering | remat | fixed GB | B per voxel | voxels per frame | GB per frame "
+              "| peak at 8 frames GB | max batch 80 GB | max batch 141 GB | fit |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for f in fits:
             print(f"| {f['size']} | {f['impl']} | {f['remat']} | {_gb(f['intercept_bytes'])} "
-                  f"| {_gb(f['bytes_per_frame'])} | {_gb(f['peak_at_8_bytes'])} | {f['max_batch']['80GB']} "
+                  f"| {f['bytes_per_voxel']:,.0f} | {f['voxels_per_frame']:,.0f} | {_gb(f['bytes_per_frame'])} | {_gb(f['peak_at_8_bytes'])} | {f['max_batch']['80GB']} "
                   f"| {f['max_batch']['141GB']} | {f['fit']} |")
     for o in official:
         if "skipped" in o:
@@ -364,6 +370,8 @@ def main(argv=None) -> int:
                     help="the authors' repository: their model's peak RSS on the same frames")
     ap.add_argument("--timeout", type=float, default=3600, help="seconds per point")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                    help="print the tables (and write --json) from earlier runs' JSON files, no compiling")
     ap.add_argument("--_point", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_official_size", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -392,6 +400,16 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
+    if args.merge:
+        results, official = [], []
+        for path in args.merge:
+            d = json.loads(pathlib.Path(path).read_text())
+            results += d.get("points", [])
+            official += d.get("official", [])
+        return _report(results, official, [s for s in SIZES if any(r.get("size") == s for r in results)],
+                       sorted({r["impl"] for r in results}, key=IMPLS.index),
+                       sorted({r["remat"] for r in results}, key=REMATS.index), args.json)
+
     base = [sys.executable, __file__, "--config", args.config, "--chunk-mb", str(args.chunk_mb),
             "--dtype", args.dtype, "--steps", str(args.steps)] + (["--run"] if args.run else [])
     results = []
@@ -410,6 +428,19 @@ def main(argv=None) -> int:
                          f"compile {r['compile_s']:.0f} s")
                 print(f"  {brief}", file=sys.stderr, flush=True)
     sizes = [s for s in SIZES if any(p[0] == s for p in points)]
+    official = []
+    if args.official:
+        for size in sizes:
+            o = _child([sys.executable, __file__, "--official", args.official, "--steps",
+                        str(args.steps), "--_official_size", size], args.timeout)
+            o.setdefault("size", size)
+            official.append(o)
+    return _report(results, official, sizes, impls, remats, args.json)
+
+
+def _report(results: list[dict], official: list[dict], sizes: list[str], impls: list[str],
+            remats: list[str], json_path: str | None) -> int:
+    """Fits for the largest frame size, the tables, the JSON; exit status 1 if a point failed."""
     top = sizes[-1]
     fits = []
     for impl in impls:
@@ -418,16 +449,9 @@ def main(argv=None) -> int:
                              and r["remat"] == remat])
             if f:
                 fits.append(dict(f, size=top, impl=impl, remat=remat))
-    official = []
-    if args.official:
-        for size in sizes:
-            o = _child([sys.executable, __file__, "--official", args.official, "--steps",
-                        str(args.steps), "--_official_size", size], args.timeout)
-            o.setdefault("size", size)
-            official.append(o)
     print_tables(results, fits, official)
-    if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(
+    if json_path:
+        pathlib.Path(json_path).write_text(json.dumps(
             {"points": results, "fits": fits, "official": official, "voxel_size": VOXEL_SIZE,
              "sizes": {k: {"beams": v[0], "azimuth": v[1]} for k, v in SIZES.items()},
              "capacities_bytes": CAPACITIES}, indent=1))

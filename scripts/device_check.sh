@@ -46,8 +46,8 @@ if [ "$quick" = 1 ]; then
     want tests && part accel_tests 300 python -m pytest -q -p no:cacheprovider tests/test_accelerator_lowering.py -k "oracle and chunked"
     want sparse && part bench_sparse 300 python scripts/bench_sparse.py --quick --no-spconv --json "$OUT/bench_sparse.json"
     want train && part bench_train 400 python scripts/bench_train.py --configs default --steps 2 --json "$OUT/bench_train.json"
-    want memory && part bench_memory 600 python scripts/bench_memory.py --config default --points 30k:1 \
-        --impls scan,chunked --run --steps 1 --timeout 280 --json "$OUT/bench_memory.json"
+    want memory && part bench_memory 1500 python scripts/bench_memory.py --config default --points 30k:1 \
+        --impls scan,chunked --run --steps 1 --timeout 700 --json "$OUT/bench_memory.json"
 else
     want tests && part flat_tests 100 python -m pytest -q -p no:cacheprovider tests/test_sparse_ops.py tests/test_sparse_perf_invariants.py -k flat
     want tests && part accel_tests 100 python -m pytest -q -p no:cacheprovider tests/test_accelerator_lowering.py

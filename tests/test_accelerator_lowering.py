@@ -254,10 +254,15 @@ def test_bench_memory_points_and_batch_fit():
         bm.parse_choices("scan,cuda", bm.IMPLS, "--impls")
     assert bm.main(["--points", "99k:1"]) == 2
     gb = 1e9
-    rows = [{"frames_per_step": b, "peak_bytes": 2 * gb + 9 * gb * b, "state_bytes": 1.3 * gb}
-            for b in (1, 2)]
+    rows = [{"frames_per_step": b, "voxels": 1000 * b, "peak_bytes": 2 * gb + 9 * gb * b,
+             "state_bytes": 1.3 * gb} for b in (1, 2)]
     fit = bm.fit_batches(rows)
     assert fit["max_batch"] == {"80GB": 8, "141GB": 15}          # (80 - 2) / 9, (141 - 2) / 9
     assert abs(fit["bytes_per_frame"] - 9 * gb) < 1 and abs(fit["intercept_bytes"] - 2 * gb) < 1
     one = bm.fit_batches(rows[:1])                                 # state fixed, the rest scales
     assert one["intercept_bytes"] == 1.3 * gb and one["max_batch"]["80GB"] == 8
+    # frames of one nominal size that differ: the fit follows the voxels, not the frame count
+    uneven = [dict(rows[0]), {"frames_per_step": 2, "voxels": 2500, "peak_bytes": 2 * gb + 9 * gb * 2.5,
+                              "state_bytes": 1.3 * gb}]
+    fit = bm.fit_batches(uneven)
+    assert abs(fit["bytes_per_voxel"] - 9e6) < 1 and abs(fit["voxels_per_frame"] - 1125) < 1e-9
