@@ -443,12 +443,17 @@ def _report(results: list[dict], official: list[dict], sizes: list[str], impls: 
     """Fits for the largest frame size, the tables, the JSON; exit status 1 if a point failed."""
     top = sizes[-1]
     fits = []
+    variants = sorted({(r.get("dtype", "float32"), r.get("chunk_mb", 64)) for r in results})
     for impl in impls:
         for remat in remats:
-            f = fit_batches([r for r in results if r["size"] == top and r["impl"] == impl
-                             and r["remat"] == remat])
-            if f:
-                fits.append(dict(f, size=top, impl=impl, remat=remat))
+            for dtype, chunk_mb in variants:
+                f = fit_batches([r for r in results if r["size"] == top and r["impl"] == impl
+                                 and r["remat"] == remat and r.get("dtype", "float32") == dtype
+                                 and r.get("chunk_mb", 64) == chunk_mb])
+                if f:
+                    name = impl + (f" {chunk_mb} MiB" if impl in ("chunked", "grouped", "accelerator") else "")
+                    name += "" if dtype == "float32" else f" {dtype}"
+                    fits.append(dict(f, size=top, impl=name, remat=remat))
     print_tables(results, fits, official)
     if json_path:
         pathlib.Path(json_path).write_text(json.dumps(
