@@ -41,7 +41,7 @@ SPECS = [KernelSpec.cubic(1), KernelSpec.cubic(3), KernelSpec.cubic(5), KernelSp
          KernelSpec.cubic(3, 2), KernelSpec((3, 5, 3), (1, 1, 2))]
 
 
-@pytest.mark.parametrize("impl", ["scan", "flat"])
+@pytest.mark.parametrize("impl", ["scan", "flat", "chunked"])
 @pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.name)
 def test_subm_conv_matches_dense_forward_and_grads(spec, impl):
     rng = np.random.default_rng(spec.volume + sum(spec.dilation))
