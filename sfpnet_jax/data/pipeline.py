@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import signal
+import sys
 from typing import Any, Iterator, NamedTuple, Sequence
 
 import grain
@@ -226,6 +227,21 @@ def _ignore_interrupts(*_worker_info) -> None:
     closes the pipeline, which stops the workers cleanly (:func:`_iterate`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    """Linux: the kernel kills this worker when its parent dies (a parent killed with SIGKILL
+    or by the OOM killer cannot stop its workers, which would otherwise run on as orphans).
+    The kernel ties this to the thread that started the worker: iterate a pipeline from a
+    thread that outlives it (the main thread, as every command does)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)     # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
 
 
 def _prefetch(ds, workers: int, config, read_ahead: int | None = None):
