@@ -280,4 +280,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from sfpnet_jax.cli import run, use_huge_pages
+
+    use_huge_pages()
+    sys.exit(run(main))

@@ -464,4 +464,7 @@ def _report(results: list[dict], official: list[dict], sizes: list[str], impls: 
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from sfpnet_jax.cli import run, use_huge_pages
+
+    use_huge_pages()
+    sys.exit(run(main))

@@ -90,6 +90,7 @@ def _close(a, b, what):
             f"{what}: {jax.tree_util.keystr(path)}: L2 error {err:.3g}, max {np.abs(x - y).max():.3g}")
 
 
+@pytest.mark.slow      # the vmapped run and four separate runs, each compiled: ~2-4 min on 2 cores
 def test_vmapped_training_equals_separate_runs(setup):
     config, info, model_cfg, mesh, batches, cache, init = setup
     t0 = time.perf_counter()

@@ -125,11 +125,19 @@ def test_absl_flag_errors_exit_2(tmp_path):
     (("--config.optimizer.lr=-1e-3",), "error: config.optimizer.lr=-0.001: must be > 0"),
     (("--config.dataset=nope",), "error: config.dataset='nope': unknown dataset 'nope'"),
 ])
-def test_config_validated_before_anything_runs(args, msg):
-    p = _command("experiments.train", *args, f"--workdir={REPO / 'runs' / 'never_written'}")
-    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
-    assert p.stderr.startswith(msg) and len(p.stderr.strip().splitlines()) == 1, p.stderr
-    assert not (REPO / "runs" / "never_written").exists()
+def test_config_validated_before_anything_runs(args, msg, tmp_path):
+    """In-process through the commands' wrapper (test_absl_flag_errors_exit_2 covers the
+    subprocess path): one error line, exit 2, nothing written."""
+    import io
+
+    from experiments import train
+    from sfpnet_jax.cli import run
+
+    err = io.StringIO()
+    rc = run(lambda: train.main([*args, f"--workdir={tmp_path / 'never_written'}"]), stderr=err)
+    assert rc == 2, err.getvalue()
+    assert err.getvalue().startswith(msg) and len(err.getvalue().strip().splitlines()) == 1, err.getvalue()
+    assert not (tmp_path / "never_written").exists()
 
 
 def test_dataset_without_data_root_shows_the_layout():

@@ -3,6 +3,7 @@ bucket, the export of the authors' checkpoint gives their logits, the Segmenter 
 no Flax, and bad exports / frames are one clear error each."""
 
 import json
+import os
 import pathlib
 import shutil
 import subprocess
@@ -204,7 +205,11 @@ def test_segmenter_in_a_fresh_process_imports_no_flax(exported, tmp_path):
         "bad = [m for m in sys.modules if m.split('.')[0] in ('flax', 'orbax', 'ml_collections', 'optax', 'grain')"
         " or m.startswith(('sfpnet_jax.model', 'sfpnet_jax.train', 'sfpnet_jax.sparse.nn', 'sfpnet_jax.sparse.batch'))]\n"
         "print('IMPORTED', bad)\n")
-    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
+    # as a deployed process starts: no compilation cache configured (the tests' own, which
+    # conftest hands to subprocesses, would take precedence over the export folder's)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True,
+                       timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "IMPORTED []" in r.stdout, r.stdout
     assert any((out / "xla_cache").iterdir())       # the compiled program, for later starts

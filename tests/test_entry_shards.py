@@ -85,6 +85,7 @@ def _run(script: str, timeout: int = 900) -> dict:
     return json.loads(res.stdout.split("RESULT")[-1])
 
 
+@pytest.mark.slow      # a 2-device subprocess compiling split and unsplit stacked steps: ~2-3 min
 def test_split_entries_equal_each_share_alone():
     out = _run(STEP_SCRIPT.format(repo=str(REPO)))
     assert max(out["state_err"]) <= 1.0, out

@@ -16,15 +16,17 @@ from sfpnet_jax.model.official import CheckpointMismatch, convert_state_dict, re
 from sfpnet_jax.model.sfpnet import SFPNet, Switches, count_params
 from sfpnet_jax.sparse import ops
 from sfpnet_jax.sparse.batch import FrameVoxels, build_batch
+from sfpnet_jax.train.state import init_variables
 
 @functools.lru_cache(maxsize=None)
 def _jitted(cfg):
     model = SFPNet(cfg)
-    return jax.jit(model.init), jax.jit(model.apply)
+    return None, jax.jit(model.apply)
 
 
-def init(cfg, key, batch):
-    return _jitted(cfg)[0](key, batch)
+def init(cfg, seed: int):
+    """Initial variables (the host draw of ``create_train_state``: no compilation)."""
+    return init_variables(cfg, seed)
 
 
 def apply(cfg, variables, batch, switches=None):
@@ -82,7 +84,7 @@ def make_frame(seed, n=300, name="f"):
 def small_setup():
     frames = [make_frame(0), make_frame(1, 250)]
     batch = build_batch(frames, SMALL.kernels_per_level(), tile=32)
-    variables = init(SMALL, jax.random.PRNGKey(0), batch)
+    variables = init(SMALL, 0)
     variables = randomize_stats(variables)
     return frames, batch, variables
 
@@ -150,8 +152,8 @@ def _embed(small_vars, full_vars, fix_f):
 
 
 def _compare(full_cfg, small_cfg, switches, fix_f, batch):
-    full = randomize_stats(init(full_cfg, jax.random.PRNGKey(1), batch))
-    small = randomize_stats(init(small_cfg, jax.random.PRNGKey(2), batch), seed=3)
+    full = randomize_stats(init(full_cfg, 1))
+    small = randomize_stats(init(small_cfg, 2), seed=3)
     merged = _embed(small, full, fix_f)
     want = apply(small_cfg, small, batch)
     got = apply(full_cfg, merged, batch, switches)
@@ -185,7 +187,7 @@ def test_switch_no_sfp_blocks_equals_static_model(small_setup):
 def test_vmap_over_stacked_params_and_switches(small_setup):
     _, batch, variables = small_setup
     model = SFPNet(SMALL)
-    v2 = randomize_stats(init(SMALL, jax.random.PRNGKey(5), batch), seed=7)
+    v2 = randomize_stats(init(SMALL, 5), seed=7)
     stacked = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), variables, v2)
     sw = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), Switches.make(), Switches.make(focal_levels=2, global_pool=False))
     out = jax.jit(jax.vmap(lambda v, s: model.apply(v, batch, s)))(stacked, sw)

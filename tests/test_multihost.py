@@ -70,6 +70,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow      # two processes plus a one-device run, each compiling its step: ~2-3 min
 def test_two_processes_equal_one_device(tmp_path):
     cache = str(tmp_path / "cache")
     # generate the synthetic set once, before the two processes read it

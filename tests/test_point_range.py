@@ -3,14 +3,13 @@ so evaluation and prediction never fall back to the padding row (which argmax wo
 class 0). A point far outside gets the prediction of its clamped voxel, and the confusion matrix
 counts every labelled point exactly once."""
 
-import jax
 import numpy as np
 import pytest
 
 from experiments import common
 from sfpnet_jax.train import evaluator as evaluate
 from sfpnet_jax.data import Frame
-from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
+from sfpnet_jax.train.state import init_variables
 
 FAR = np.array([1000.0, 0.0, 0.5], np.float32)     # far outside any range
 RANGE = (-8.0, -8.0, -3.0, 8.0, 8.0, 2.0)
@@ -51,7 +50,7 @@ def setup(tmp_path_factory):
     c.num_workers = 0
     c.shape_warmup_batches = 1
     model_cfg = common.model_config(c)
-    variables = jax.jit(SFPNet(model_cfg).init)(jax.random.PRNGKey(0), dummy_batch(model_cfg))
+    variables = init_variables(model_cfg, 0)
     ds = WithFarPoints(common.make_dataset(c, "train"))
     return c, model_cfg, variables, ds
 

@@ -10,6 +10,7 @@ from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches
 from sfpnet_jax.sparse.batch import build_batch
+from sfpnet_jax.train.state import init_variables
 from tests.test_model import make_frame
 
 # Two levels, one residual block per stage, two focal levels: the smallest config that has every
@@ -22,7 +23,7 @@ SMALL = SFPNetConfig(input_c=3, m=8, classes=5, layers=(8, 12), block_reps=1, fo
 @pytest.fixture(scope="module")
 def setup():
     batch = build_batch([make_frame(0), make_frame(1, 250)], SMALL.kernels_per_level(), tile=32)
-    variables = jax.jit(SFPNet(SMALL).init)(jax.random.PRNGKey(0), batch)
+    variables = init_variables(SMALL, 0)
     r = jnp.asarray(np.random.default_rng(0).standard_normal((batch.feats.shape[0], SMALL.classes)),
                     jnp.float32)
     return batch, variables, r
