@@ -13,9 +13,8 @@ Recipe tuned for a short run (480 steps; each choice measured on the simulator's
 * 20 epochs of 48 frames (480 steps): with 10 or 12 the poly schedule decays before the small
   classes are learned (45.7 / 42.6 val mIoU, person and traffic-sign at 0); validation every 5
   epochs (4 points of a learning curve);
-* four epochs (96 batches) read ahead to size the padded shapes: the augmented frames of later
-  epochs then fit, so the run compiles its step once (one epoch read ahead: 4 compilations, at
-  steps 0, 25, 53 and 78, ~40 s each on a 2-core CPU; ``scripts/count_shapes.py``).
+* one epoch (24 batches) read ahead to size the padded shapes; the augmented frames of the next
+  epochs still grow them, so the run compiles its step 4 times (at steps 0, 25, 53 and 78).
 Measured: val mIoU 27.9 (unweighted, drop-path 0.1) vs 37.7 (this recipe) after 120 steps; the
 whole run's time and mIoU are in docs/training.md ("The default run") and come from
 ``scripts/bench_train.py --default-run``.
@@ -34,9 +33,9 @@ def get_config():
     c.model = base.model_config(m=16, layers=(16, 24, 32, 48, 48), block_reps=1, drop_path_rate=0.0)
     c.batch_size = 2
     c.num_epochs = 20
-    # Coarser capacity ladder and four epochs read ahead: the run compiles its step once.
+    # Coarser capacity ladder and one epoch read ahead.
     c.capacity_growth = 1.5
-    c.shape_warmup_batches = 96
+    c.shape_warmup_batches = 24
     c.optimizer.lr = 2e-3
     c.loss.class_weight_power = 0.5
     c.checkpoint_every_steps = 50

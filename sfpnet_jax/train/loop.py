@@ -249,9 +249,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
                         skips=skips)
     end = num_steps if stop_after is None else min(num_steps, start + stop_after)
     # across processes the padded shapes are agreed once per read-ahead window, not per step
-    # the read-ahead may span epochs (one pipeline serves them all): more augmented frames seen
-    # before the first step means fewer shapes, each a compilation, later
-    batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), end - start),
+    batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), spe),
                                    limit=end - start if stabilize.agree is not None else None)
     writer = (MetricWriter(str(workdir), resume_step=start, tensorboard=not stacked) if main
               else _NoWriter())
