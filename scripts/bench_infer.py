@@ -27,7 +27,6 @@ spinning frame at 0.2 m; ``paper``: the paper configuration at 0.1 m, bench_trai
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import pathlib
@@ -39,13 +38,8 @@ import time
 REPO = pathlib.Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
-
-
-def _bench_train():
-    spec = importlib.util.spec_from_file_location("bench_train", REPO / "scripts" / "bench_train.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+if str(REPO / "scripts") not in sys.path:
+    sys.path.insert(0, str(REPO / "scripts"))           # harness/
 
 
 def _stats(times) -> dict:
@@ -68,9 +62,10 @@ def model_and_frames(which: str, count: int):
     """Config, model config and ``count`` simulated frames (bench_train's frame and configs)."""
     from sfpnet_jax.data import simulate_frame
 
-    bt = _bench_train()
+    from harness.frames import paper_frame_batch
+
     voxel = 0.1 if which == "paper" else 0.2
-    config, info, model_cfg, frames, _, _, _ = bt.paper_frame_batch(which, voxel, 1, "float32")
+    config, info, model_cfg, frames, _, _, _ = paper_frame_batch(which, voxel, 1, "float32")
     frames += [simulate_frame("spinning", seed=s) for s in range(1, count)]
     return config, info, model_cfg, frames
 
@@ -192,10 +187,9 @@ def official_eval(official_dir: str, which: str, repeats: int) -> dict:
         return {"skipped": f"torch/spconv not importable ({e})"}
     import numpy as np
 
-    bt = _bench_train()
-    bt._patch_official_imports()
-    sys.path.insert(0, str(pathlib.Path(official_dir).resolve()))
-    from model import backbone                                  # the user's copy of their code
+    from harness.official import build_semantic, import_backbone
+
+    backbone = import_backbone(official_dir)
     import spconv.pytorch as spconv
 
     from sfpnet_jax.sparse.voxelize import voxelize
@@ -205,11 +199,7 @@ def official_eval(official_dir: str, which: str, repeats: int) -> dict:
                  point_range=tuple(config.point_range) or None)
     coords = np.concatenate([np.zeros((v.num_voxels, 1), np.int64), v.coords.astype(np.int64)], 1)
     coords[:, 1:] -= coords[:, 1:].min(0)
-    net = backbone.Semantic(
-        input_c=mc.input_c, m=mc.m, classes=mc.classes, block_reps=mc.block_reps, layers=list(mc.layers),
-        focal_r=[list(x) for x in mc.focal_r], focal_th=[list(x) for x in mc.focal_th],
-        focal_h=[list(x) for x in mc.focal_h], drop_path_rate=mc.drop_path_rate,
-        unet_layers=list(mc.unet_layers)).eval()
+    net = build_semantic(backbone, mc).eval()
     idx = torch.from_numpy(coords.astype(np.int32))
     shape = (coords[:, 1:].max(0) + 1).tolist()
     f_t = torch.from_numpy(v.feats)

@@ -159,11 +159,13 @@ def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str
     import jax
     import numpy as np
 
-    from bench_train import _import_train, paper_frame_batch
+    from harness.frames import paper_frame_batch
     from sfpnet_jax.model.sfpnet import Switches, count_params
     from sfpnet_jax.train import make_optimizer
+    from sfpnet_jax.train.parallel import make_mesh, replicate, shard_batch
+    from sfpnet_jax.train.state import create_train_state
+    from sfpnet_jax.train.step import create_model, make_train_step
 
-    make_mesh, replicate, shard_batch, create_train_state, create_model, make_train_step = _import_train()
     t0 = time.perf_counter()
     config, info, model_cfg, frames, fv, host, _ = paper_frame_batch(
         config_name, VOXEL_SIZE if config_name == "paper" else 0.1, batch, dtype, lidar_spec(size))
@@ -242,7 +244,7 @@ def official_point(official_dir: str, size: str, steps: int) -> dict:
         import torch  # noqa: F401
     except ImportError as e:
         return {"size": size, "skipped": f"the authors' model needs torch and spconv ({e})"}
-    from bench_train import official_bench
+    from harness.official import official_bench
 
     out = official_bench(official_dir, steps, VOXEL_SIZE, 1, lidar=lidar_spec(size))
     out["size"] = size

@@ -30,6 +30,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))      # harness/
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -156,17 +157,17 @@ def host_build(points: np.ndarray, voxel_sizes=(0.1, 0.2), repeats: int = 5) -> 
 
 
 def _spconv():
+    """torch and ``spconv.pytorch`` with spconv's CPU stream patch applied, or None where they
+    do not import."""
     try:
         import torch
         import spconv.pytorch as spconv
-        from spconv.pytorch import cppcore
+        from spconv.pytorch import cppcore  # noqa: F401
     except Exception:  # noqa: BLE001
         return None
-    # spconv's CPU backward asks for a CUDA stream, which CPU-only torch cannot give.
-    cppcore.get_current_stream = lambda: 0
-    import spconv.pytorch.ops as spops
-    if hasattr(spops, "get_current_stream"):
-        spops.get_current_stream = lambda: 0
+    from harness.official import patch_spconv_cpu_stream
+
+    patch_spconv_cpu_stream()
     return torch, spconv
 
 

@@ -21,8 +21,9 @@ def bench():
 
 
 def fake_child(times: list[float], steps: int = 2) -> list[str]:
-    """A child speaking the protocol through the script's own ``_serve_rounds``: round r's steps
-    take ``times[r]`` seconds each (reported, not slept)."""
+    """A child speaking the protocol through the script's ``serve_rounds`` (from
+    ``scripts/harness/rounds.py``): round r's steps take ``times[r]`` seconds each (reported,
+    not slept)."""
     code = f"""
 import importlib.util, json, sys
 spec = importlib.util.spec_from_file_location("b", {str(SCRIPT)!r})
@@ -32,7 +33,7 @@ calls = []
 def run_steps(n):
     calls.append(n)
     return [times[len(calls) - 1]] * n
-rounds = b._serve_rounds(run_steps, {steps})
+rounds = b.serve_rounds(run_steps, {steps})
 assert sys.argv[-1] == "--_serve", sys.argv
 print("RESULT" + json.dumps({{"rounds": rounds, "step_s_median": times[0]}}), flush=True)
 """
