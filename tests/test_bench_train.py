@@ -59,3 +59,19 @@ def test_rounds_need_the_paper_config(bench, capsys):
     with pytest.raises(SystemExit):
         bench.main(["--configs", "default", "--official", "/nowhere", "--rounds", "2"])
     assert "add paper to --configs" in capsys.readouterr().err
+
+
+def test_plot_from_redraws_the_saved_default_run(bench, tmp_path):
+    png = tmp_path / "curve.png"
+    saved = SCRIPT.parents[1] / "docs" / "default_run.json"
+    assert bench.main(["--plot-from", str(saved), "--default-run-plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_from_a_json_without_a_default_run_names_the_file(bench, tmp_path):
+    from sfpnet_jax.errors import UserInputError
+
+    saved = tmp_path / "steps_only.json"
+    saved.write_text('{"steps": []}')
+    with pytest.raises(UserInputError, match=r"steps_only.json: no 'default_run' result"):
+        bench.main(["--plot-from", str(saved), "--default-run-plot", str(tmp_path / "x.png")])
