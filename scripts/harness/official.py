@@ -74,12 +74,33 @@ def patch_official_imports() -> None:
 
 def import_backbone(official_dir: str):
     """The authors' ``model.backbone`` module from ``official_dir`` (their repository), with
-    :func:`patch_official_imports` applied first."""
+    :func:`patch_official_imports` applied first and their positional embedding made to run on
+    CPU tensors (:func:`patch_cpu_positional_embedding`)."""
     patch_official_imports()
     sys.path.insert(0, str(pathlib.Path(official_dir).resolve()))
     from model import backbone                                  # the user's copy of their code
 
+    patch_cpu_positional_embedding(backbone)
     return backbone
+
+
+def patch_cpu_positional_embedding(backbone) -> None:
+    """Their ``Cosine_aug.forward`` moves a tensor to ``xyz.get_device()``, which is -1 for a CPU
+    tensor: on a CPU tensor it is given a view of ``xyz`` whose ``get_device()`` says ``"cpu"``
+    (patched once per module)."""
+    orig_pe = backbone.Cosine_aug.forward
+    if getattr(orig_pe, "_cpu_patched", False):
+        return
+
+    def cpu_pe(self, xyz):
+        # theirs moves a tensor to xyz.get_device(), which is -1 for a CPU tensor
+        if xyz.get_device() < 0:
+            xyz = xyz.view_as(xyz)
+            xyz.get_device = lambda: "cpu"
+        return orig_pe(self, xyz)
+
+    cpu_pe._cpu_patched = True
+    backbone.Cosine_aug.forward = cpu_pe
 
 
 def build_semantic(backbone, mc):
@@ -102,16 +123,6 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
     backbone = import_backbone(official_dir)
     import spconv.pytorch as spconv
 
-    orig_pe = backbone.Cosine_aug.forward
-
-    def cpu_pe(self, xyz):
-        # theirs moves a tensor to xyz.get_device(), which is -1 for a CPU tensor
-        if xyz.get_device() < 0:
-            xyz = xyz.view_as(xyz)
-            xyz.get_device = lambda: "cpu"
-        return orig_pe(self, xyz)
-
-    backbone.Cosine_aug.forward = cpu_pe
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     config, info, mc, frames, fv, host, _ = paper_frame_batch("paper", voxel_size, 1, "float32", lidar)
