@@ -134,7 +134,8 @@ def official_model_config(state_dict, config, explicit_fields: Sequence[str] = (
     :class:`CheckpointMismatch` when they differ); the experiment's runtime settings
     (``compute_dtype``, ``drop_path_rate``) and the explicitly overridden ``--config.model.*``
     fields on top (where those build another network, a warning says how)."""
-    from sfpnet_jax.model.official import CheckpointMismatch, dataset_mismatch, infer_config, resolve_config
+    from sfpnet_jax.official.config import dataset_mismatch, infer_config, resolve_config
+    from sfpnet_jax.official.state_dict import CheckpointMismatch
 
     inferred = infer_config(state_dict)
     info = dataset_info(config)
@@ -160,8 +161,9 @@ def load_variables(*, workdir: str | None = None, checkpoint: str | None = None,
     converted checkpoint folder, or an official ``.pth``/``.npz`` state_dict (whose architecture
     is inferred from it; ``explicit_model_fields``: ``config.model`` fields the user set, which
     win over the inferred ones)."""
-    from sfpnet_jax.model.official import (CheckpointMismatch, convert_state_dict, load_converted,
-                                           read_state_dict)
+    from sfpnet_jax.official.convert import convert_state_dict
+    from sfpnet_jax.official.state_dict import CheckpointMismatch, read_state_dict
+    from sfpnet_jax.train.checkpoint import load_converted
 
     if workdir and config is None:
         config = load_workdir_config(workdir)

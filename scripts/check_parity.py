@@ -25,11 +25,12 @@ import sys
 
 import jax
 
-from sfpnet_jax import parity
-from sfpnet_jax.cli import UsageError
+from sfpnet_jax.cli import UsageError, parse_overrides
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.model.official import (config_differences, config_from_json, infer_config,
-                                       parse_overrides, read_state_dict, resolve_config)
+from sfpnet_jax.official import parity
+from sfpnet_jax.official.config import config_differences, config_from_json, infer_config, resolve_config
+from sfpnet_jax.official.parity import Check
+from sfpnet_jax.official.state_dict import read_state_dict
 
 
 def resolve(args) -> SFPNetConfig:
@@ -53,6 +54,34 @@ def resolve(args) -> SFPNetConfig:
     return cfg
 
 
+def format_table(checks: list[Check], title: str) -> str:
+    """One line per check: its norm, relative and absolute error, reference norm, the allowed
+    error and the result."""
+    width = max([len(title)] + [len(c.name) for c in checks])
+    lines = [f"{title:{width}s} {'norm':>4s} {'rel err':>10s} {'err':>10s} {'|ref|':>10s} "
+             f"{'allowed':>10s}  result"]
+    for c in checks:
+        lines.append(f"{c.name:{width}s} {c.norm:>4s} {c.rel:10.2e} {c.err:10.2e} {c.ref:10.2e} "
+                     f"{c.allowed:10.2e}  {'ok' if c.ok else 'MISMATCH'}{' ' + c.note if c.note else ''}")
+    return "\n".join(lines)
+
+
+def summarize(checks: list[Check]) -> str:
+    """Per kind: lines, failures and the worst relative error (checks on the absolute floor
+    apart, reported on their own)."""
+    lines = [f"{'kind':8s} {'lines':>6s} {'failed':>6s} {'worst rel':>10s}  worst line"]
+    for kind in dict.fromkeys(c.kind for c in checks):
+        cs = [c for c in checks if c.kind == kind]
+        rel = [c for c in cs if c.note != parity.ZERO_NOTE] or cs
+        worst = max(rel, key=lambda c: c.rel)
+        zero = [c for c in cs if c.note == parity.ZERO_NOTE]
+        extra = (f"; {len(zero)} zero up to rounding, on the abs floor (max {zero[0].norm} err "
+                 f"{max(c.err for c in zero):.1e})" if zero else "")
+        lines.append(f"{kind:8s} {len(cs):6d} {sum(not c.ok for c in cs):6d} {worst.rel:10.2e}  "
+                     f"{worst.name}{extra}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--fixture", required=True, type=pathlib.Path)
@@ -63,9 +92,9 @@ def main(argv: list[str] | None = None) -> int:
                          "inferred from the checkpoint")
     ap.add_argument("--set", nargs="*", help="override config fields, e.g. classes=16")
     ap.add_argument("--rtol", type=float, default=1e-4, help="max error relative to the largest |value|")
-    ap.add_argument("--step-rtol", type=float, default=parity.StepTolerance.rtol,
+    ap.add_argument("--step-rtol", type=float, default=parity.STEP_RTOL,
                     help="training-mode step: max relative L2 error per tensor")
-    ap.add_argument("--grad-atol", type=float, default=parity.StepTolerance.grad_atol,
+    ap.add_argument("--grad-atol", type=float, default=parity.GRAD_ATOL,
                     help="training-mode step: absolute L2 floor for gradients that are zero up to rounding")
     args = ap.parse_args(argv)
     jax.config.update("jax_default_matmul_precision", "highest")
@@ -77,20 +106,17 @@ def main(argv: list[str] | None = None) -> int:
         checks += parity.check_operators(args.fixture, args.rtol)
     if (args.fixture / "network.npz").exists():
         checks += parity.check_network(args.fixture, args.checkpoint, args.rtol, cfg)
-    print(f"{'check':32s} {'max abs err':>12s} {'max rel err':>12s}  result")
-    for c in checks:
-        res = "ok" if c.ok else "MISMATCH"
-        print(f"{c.name:32s} {c.max_abs:12.3e} {c.max_rel:12.3e}  {res} {c.note}")
+    print(format_table(checks, "eval-mode check"))
     bad = [c.name for c in checks if not c.ok]
-    print(f"\n{len(checks) - len(bad)}/{len(checks)} checks within rtol={args.rtol:g}"
-          + (f"; mismatches: {', '.join(bad)}" if bad else ""))
+    print(f"\n{len(checks) - len(bad)}/{len(checks)} checks within rtol={args.rtol:g} (max norm; "
+          "n_params exact)" + (f"; mismatches: {', '.join(bad)}" if bad else ""))
     if (args.fixture / parity.TRAIN_STEP_FILE).exists():
-        tol = parity.StepTolerance(rtol=args.step_rtol, grad_atol=args.grad_atol)
-        steps = parity.check_train_step(args.fixture, args.checkpoint, cfg, tol)
-        print("\n" + parity.format_step_table(steps) + "\n\n" + parity.summarize_step_checks(steps))
+        tols = parity.step_tolerances(args.step_rtol, args.grad_atol)
+        steps = parity.check_train_step(args.fixture, args.checkpoint, cfg, tols)
+        print("\n" + format_table(steps, "training-mode check") + "\n\n" + summarize(steps))
         step_bad = [c.name for c in steps if not c.ok]
         print(f"\n{len(steps) - len(step_bad)}/{len(steps)} training-mode checks within "
-              f"step-rtol={tol.rtol:g} (zero gradients: grad-atol={tol.grad_atol:g})"
+              f"step-rtol={args.step_rtol:g} (L2; zero gradients: grad-atol={args.grad_atol:g})"
               + (f"; mismatches: {', '.join(step_bad)}" if step_bad else ""))
         bad += step_bad
     return 1 if bad else 0

@@ -9,7 +9,7 @@ checkpoint's keys and shapes; an explicit ``--config`` and/or ``--set`` wins, an
 a different network than the checkpoint's that is reported. Strict: unknown keys, missing keys
 and shape mismatches are an error (a summary, the first few of each, the full list in a file).
 Writes ``OUT/variables`` (orbax) and ``OUT/config.json``; load them with
-``sfpnet_jax.model.official.load_converted(OUT)``.
+``sfpnet_jax.train.checkpoint.load_converted(OUT)``.
 """
 
 from __future__ import annotations
@@ -18,11 +18,13 @@ import argparse
 import pathlib
 import sys
 
+from sfpnet_jax.cli import parse_overrides
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.model.official import (CheckpointMismatch, config_from_json, convert_state_dict,
-                                       infer_config, parse_overrides, read_state_dict,
-                                       resolve_config, save_converted)
 from sfpnet_jax.model.sfpnet import count_params
+from sfpnet_jax.official.config import config_from_json, infer_config, resolve_config
+from sfpnet_jax.official.convert import convert_state_dict
+from sfpnet_jax.official.state_dict import CheckpointMismatch, read_state_dict
+from sfpnet_jax.train.checkpoint import save_converted
 
 
 def resolve(args, state_dict) -> SFPNetConfig:

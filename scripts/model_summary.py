@@ -10,45 +10,45 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
-import json
-import pathlib
 import sys
 
 from flax import traverse_util
 
+from sfpnet_jax.cli import UsageError, parse_overrides
+from sfpnet_jax.model import structure
 from sfpnet_jax.model.config import PAPER_CONFIG, SFPNetConfig
 from sfpnet_jax.model.sfpnet import param_shapes
+from sfpnet_jax.official.config import config_from_json
+
+MODULE_TYPES = {structure.INPUT_CONV: "input conv", structure.OUTPUT_LAYER: "head",
+                structure.LINEAR: "head", structure.BLOCKS: "residual (encoder)",
+                structure.BLOCKS_TAIL: "residual (decoder)", structure.DOWN_PATH: "down (stride-2)",
+                structure.UP_PATH: "up (inverse)"}
+SFP_PART_NAMES = {structure.SFPM: "SFPM", "mlp": "MLP", "norm": "norms"}
 
 
-def module_type(path: tuple[str, ...]) -> str:
-    if path[0] in ("input_conv",):
-        return "input conv"
-    if path[0] in ("output_layer", "linear"):
-        return "head"
-    for p in path:
-        if p == "focalblk":
-            sub = path[path.index(p) + 1]
-            return "SFP block: " + ("SFPM" if sub == "modulation" else "MLP" if sub.startswith("fc") else "norms")
-    last = [p for p in path if p != "u"][1]
-    return {"blocks": "residual (encoder)", "blocks_tail": "residual (decoder)",
-            "conv": "down (stride-2)", "deconv": "up (inverse)"}.get(last, last)
+def module_type(v: structure.VariablePath) -> str:
+    """The table row of a variable: its module, or, in an SFP block, its part."""
+    if v.module == structure.FOCALBLK:
+        return "SFP block: " + SFP_PART_NAMES[v.part]
+    return MODULE_TYPES[v.module]
 
 
-def level_of(path: tuple[str, ...]) -> str:
-    if path[0] != "unet":
-        return "-"
-    return str(1 + sum(1 for p in path if p == "u"))
+def level_of(v: structure.VariablePath) -> str:
+    """1-based U-Net level, ``-`` for the input conv and the head."""
+    return str(v.unet_level) if v.in_unet else "-"
 
 
 def summarize(cfg: SFPNetConfig) -> tuple[dict, dict, int]:
     flat = traverse_util.flatten_dict(param_shapes(cfg))
     by_level, by_type = collections.Counter(), collections.Counter()
     for path, s in flat.items():
+        v = structure.parse(path, "params")
         n = 1
         for d in s.shape:
             n *= int(d)
-        by_level[level_of(path)] += n
-        by_type[module_type(path)] += n
+        by_level[level_of(v)] += n
+        by_type[module_type(v)] += n
     return dict(by_level), dict(by_type), sum(by_level.values())
 
 
@@ -57,16 +57,13 @@ def main(argv=None) -> int:
     ap.add_argument("--config", help="JSON with official constructor arguments (or a meta.json)")
     ap.add_argument("--set", nargs="*", help="override fields, e.g. m=16 'layers=[16,32,48,64,64]'")
     args = ap.parse_args(argv)
-    cfg = PAPER_CONFIG
-    if args.config:
-        d = json.loads(pathlib.Path(args.config).read_text())
-        cfg = SFPNetConfig.from_official(d.get("config", d))
+    cfg = config_from_json(args.config) if args.config else PAPER_CONFIG
     if args.set:
-        d = dataclasses.asdict(cfg)
-        for item in args.set:
-            k, _, v = item.partition("=")
-            d[k] = json.loads(v)
-        cfg = SFPNetConfig.from_official(d)
+        overrides = parse_overrides(args.set)
+        try:
+            cfg = SFPNetConfig.from_official({**dataclasses.asdict(cfg), **overrides})
+        except (TypeError, ValueError) as e:
+            raise UsageError(f"--set {' '.join(args.set)}: {e}") from None
     by_level, by_type, total = summarize(cfg)
     print(f"SFPNet m={cfg.m} layers={list(cfg.layers)} focal_level={cfg.focal_level} "
           f"classes={cfg.classes} input_c={cfg.input_c} unet_layers={list(cfg.unet_layers)}")

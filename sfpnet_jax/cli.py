@@ -35,7 +35,7 @@ import os
 import platform
 import signal
 import sys
-from typing import Callable, Mapping, Sequence, TextIO
+from typing import Any, Callable, Mapping, Sequence, TextIO
 
 from sfpnet_jax.errors import UserInputError
 
@@ -220,3 +220,27 @@ INTERRUPTED_EXIT_CODE = 130
 
 def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+def parse_overrides(items: Sequence[str], flag: str = "--set") -> dict[str, Any]:
+    """Model-config overrides of an argparse command: ``["classes=16", "layers=[32,64]"]``
+    (values as JSON, else the plain string) -> ``{field: value}``. :class:`UsageError` for an
+    item that is not ``FIELD=VALUE`` with FIELD an :class:`~sfpnet_jax.model.config.SFPNetConfig`
+    field."""
+    import dataclasses
+    import json
+
+    from sfpnet_jax.model.config import SFPNetConfig
+
+    fields = {f.name for f in dataclasses.fields(SFPNetConfig)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in fields:
+            raise UsageError(f"{flag} {item!r}: expected FIELD=VALUE with FIELD one of "
+                             f"{', '.join(sorted(fields))}")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text
+    return out

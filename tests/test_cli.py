@@ -12,7 +12,7 @@ import pytest
 from sfpnet_jax.cli import USAGE_EXIT_CODE, run
 from sfpnet_jax.data import DatasetError
 from sfpnet_jax.errors import UserInputError
-from sfpnet_jax.model.official import CheckpointMismatch
+from sfpnet_jax.official.state_dict import CheckpointMismatch
 from sfpnet_jax.sparse.batch import CapacityError
 from sfpnet_jax.sparse.voxelize import VoxelizationError
 

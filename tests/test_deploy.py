@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from sfpnet_jax import parity
+from sfpnet_jax.official import parity
 from sfpnet_jax.deploy import Segmenter, export as ex, host
 from sfpnet_jax.deploy.runtime import ExportError
 from sfpnet_jax.errors import UserInputError
@@ -283,7 +283,7 @@ def test_export_command_rejects_unsupported_flags(argv, match, tmp_path):
 @pytest.mark.slow
 def test_export_and_predict_commands_write_the_checkpoints_files(tmp_path):
     from experiments import export as export_cmd, predict
-    from sfpnet_jax.model.official import save_converted
+    from sfpnet_jax.train.checkpoint import save_converted
 
     cfg = CFG.replace(input_c=4, classes=12)
     save_converted(tmp_path / "ck", cfg, _randomized(init_variables(cfg, 0)))

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
-from sfpnet_jax import parity
 from sfpnet_jax.model.config import PAPER_CONFIG, SFPNetConfig
-from sfpnet_jax.model.official import CheckpointMismatch, convert_state_dict, read_state_dict
 from sfpnet_jax.model.sfpnet import SFPNet, Switches, count_params
+from sfpnet_jax.official import parity
+from sfpnet_jax.official.convert import convert_state_dict
+from sfpnet_jax.official.state_dict import CheckpointMismatch, read_state_dict
 from sfpnet_jax.sparse import ops
 from sfpnet_jax.sparse.batch import FrameVoxels, build_batch
 from sfpnet_jax.train.state import init_variables
@@ -46,7 +47,7 @@ def test_paper_config_parameter_count():
 def test_parity_with_official_model(official_small):
     checks = parity.check_operators(official_small) + parity.check_network(official_small)
     checks.append(parity.check_param_count(official_small))
-    bad = [f"{c.name}: rel {c.max_rel:.2e} {c.note}" for c in checks if not c.ok]
+    bad = [str(c) for c in checks if not c.ok]
     assert not bad, bad
     assert {c.name for c in checks} >= {"logits", "unet.focalblk", "unet.u.u.u.u.focalblk",
                                         "unet.conv", "unet.deconv", "input_conv.in (embedding)"}

@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from sfpnet_jax import parity
 from sfpnet_jax.model.config import PAPER_CONFIG, SFPNetConfig
-from sfpnet_jax.model.official import (SHOWN_PER_KIND, CheckpointMismatch, config_differences,
-                                       convert_state_dict, export_state_dict, infer_config,
-                                       official_shapes, read_state_dict, resolve_config)
 from sfpnet_jax.model.sfpnet import param_shapes
+from sfpnet_jax.official import parity
+from sfpnet_jax.official.config import config_differences, infer_config, resolve_config
+from sfpnet_jax.official.convert import SHOWN_PER_KIND, convert_state_dict, export_state_dict, official_shapes
+from sfpnet_jax.official.state_dict import CheckpointMismatch, read_state_dict
 from sfpnet_jax.sparse.tables import KernelSpec
 
 
@@ -96,7 +96,7 @@ def test_parity_with_the_inferred_config_alone(official_small, official_pth):
     ckpt = official_pth
     cfg = infer_config(read_state_dict(ckpt))
     checks = parity.check_network(official_small, ckpt, cfg=cfg) + [parity.check_param_count(official_small, cfg)]
-    bad = [(c.name, c.max_rel, c.note) for c in checks if not c.ok]
+    bad = [str(c) for c in checks if not c.ok]
     assert not bad, bad
     assert len(checks) >= 11
 

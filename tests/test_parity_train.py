@@ -1,14 +1,14 @@
 """Training-mode parity with the authors' model (issue 16): one step of the training loop's own
 loss-and-gradient code on ``official-small/train_step.npz`` (drop path off, cross-entropy =
 focal loss at gamma 0) gives the authors' loss, training-mode logits, every parameter's gradient
-and every BatchNorm running statistic, each within :class:`sfpnet_jax.parity.StepTolerance`."""
+and every BatchNorm running statistic, each within :func:`sfpnet_jax.official.parity.step_tolerances`."""
 
 import numpy as np
 import pytest
 
-from sfpnet_jax import parity
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.model.official import official_shapes
+from sfpnet_jax.official import parity
+from sfpnet_jax.official.convert import official_shapes
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def test_train_step_matches_official(step_fixture):
     ours, ref, fixture = step_fixture
     checks = parity.compare_train_step(ours, ref)
     bad = [c for c in checks if not c.ok]
-    assert not bad, "\n" + parity.format_step_table(bad)
+    assert not bad, "\n" + "\n".join(map(str, bad))
     # Every parameter's gradient and every BatchNorm statistic of the model is a line.
     cfg = SFPNetConfig.from_official(parity.load_meta(fixture)["config"])
     shapes = official_shapes(cfg)

@@ -10,8 +10,8 @@ import pytest
 from sfpnet_jax import viz
 from sfpnet_jax.data import get_dataset, write_synthetic
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.model.official import save_converted
 from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
+from sfpnet_jax.train.checkpoint import save_converted
 from sfpnet_jax.viz import analysis, figures
 
 CFG = SFPNetConfig(input_c=4, m=8, classes=12, layers=(8, 12, 16), focal_r=((3, 1, 1, 1),),

@@ -46,11 +46,14 @@ file (``FileNotFoundError``), a truncated file or a metadata file that does not 
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import functools
+import json
 import logging
 import math
 import os
+import pathlib
 import sys
 import time
 from typing import Any, Mapping
@@ -60,8 +63,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from sfpnet_jax.model.config import SFPNetConfig
+
 __all__ = ["CheckpointManager", "TransientReadError", "abstract_like", "save_pytree", "load_pytree",
-           "transient_os_error"]
+           "save_converted", "load_converted", "transient_os_error"]
 
 _TMP_SUFFIX = ".orbax-checkpoint-tmp"
 DAMAGED_SUFFIX = ".damaged"
@@ -403,3 +408,29 @@ def load_pytree(path: str | os.PathLike[str], like: Any = None) -> Any:
         if like is None:
             return ckptr.restore(path)
         return ckptr.restore(path, _with_sharding(like))
+
+
+CONVERTED_CONFIG = "config.json"
+CONVERTED_VARIABLES = "variables"
+
+
+def save_converted(out_dir: str | os.PathLike[str], cfg: SFPNetConfig, variables: Mapping[str, Any],
+                   *, overwrite: bool = False) -> pathlib.Path:
+    """Write model variables (e.g. the authors' weights converted by
+    :func:`sfpnet_jax.official.convert.convert_state_dict`) as a standalone checkpoint folder:
+    ``out_dir/variables`` (:func:`save_pytree`) next to the model config
+    (``out_dir/config.json``). Returns ``out_dir``."""
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    save_pytree(out / CONVERTED_VARIABLES, jax.tree_util.tree_map(np.asarray, variables), overwrite=overwrite)
+    (out / CONVERTED_CONFIG).write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
+    return out
+
+
+def load_converted(path: str | os.PathLike[str]) -> tuple[SFPNetConfig, Any]:
+    """``(config, variables)`` of a folder written by :func:`save_converted`."""
+    path = pathlib.Path(path)
+    if not (path / CONVERTED_CONFIG).exists():
+        raise FileNotFoundError(f"{path} is not a converted checkpoint (no {CONVERTED_CONFIG})")
+    cfg = SFPNetConfig.from_official(json.loads((path / CONVERTED_CONFIG).read_text()))
+    return cfg, load_pytree(path / CONVERTED_VARIABLES)

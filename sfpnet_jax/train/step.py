@@ -3,7 +3,7 @@
 ``train_step = make_train_step(...)`` is what the training loop runs. Its per-device loss and
 gradient computation is :func:`make_loss_and_grads`'s function, which ``train_step`` calls and
 :func:`make_grad_step` exposes on its own (so a check, e.g. the training-mode parity check of
-:mod:`sfpnet_jax.parity`, runs exactly the code of the loop's step, minus the optimizer).
+:mod:`sfpnet_jax.official.parity`, runs exactly the code of the loop's step, minus the optimizer).
 """
 
 from __future__ import annotations

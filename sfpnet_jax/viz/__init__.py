@@ -25,6 +25,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from sfpnet_jax.model import structure
 from sfpnet_jax.model.config import SFPNetConfig
 
 from . import figures
@@ -125,13 +126,6 @@ def forward(cfg: SFPNetConfig, variables: Mapping, batch) -> tuple[np.ndarray, d
     return np.asarray(logits), jax.tree_util.tree_map(np.asarray, inter)
 
 
-def _level_node(tree: Mapping, level: int) -> Mapping:
-    node = tree["unet"]
-    for _ in range(level - 1):
-        node = node["u"]
-    return node
-
-
 def sfp_levels(cfg: SFPNetConfig) -> list[int]:
     """1-based U-Net levels that carry an SFP block."""
     return [l + 1 for l in range(cfg.num_levels) if cfg.has_sfp_block(l)]
@@ -147,7 +141,7 @@ def sfpm_outputs(intermediates: Mapping, level: int) -> dict[str, np.ndarray]:
     """``{'gates': [N, L(+1)], 'modulator': [N, C]}`` of the SFPM at 1-based ``level``."""
     inter = intermediates.get("intermediates", intermediates)
     try:
-        node = _level_node(inter, level)["focalblk"]["modulation"]
+        node = structure.lookup(inter, structure.sfpm_path(level - 1))
     except KeyError:
         raise KeyError(f"no SFPM intermediates at U-Net level {level}") from None
     return {k: np.asarray(node[k][0]) for k in ("gates", "modulator")}
@@ -156,10 +150,12 @@ def sfpm_outputs(intermediates: Mapping, level: int) -> dict[str, np.ndarray]:
 def focal_kernels(params: Mapping, cfg: SFPNetConfig, level: int) -> list[np.ndarray]:
     """The focal convolution kernels of 1-based ``level``, each ``[kx, ky, kz, C_in, C_out]``."""
     params = params.get("params", params)
-    node = _level_node(params, check_level(cfg, level))["focalblk"]["modulation"]
+    check_level(cfg, level)
     out = []
     for j, spec in enumerate(cfg.focal_kernels(level - 1)):
-        w = np.asarray(node[f"focal_layers_{j}"]["ctx"]["kernel"], np.float32)
+        ctx = structure.VariablePath(structure.FOCALBLK, "ctx", "kernel", level - 1,
+                                     part=structure.SFPM, focal_level=j)
+        w = np.asarray(structure.lookup(params, ctx.path), np.float32)
         if w.shape[0] != spec.volume:
             raise ValueError(f"level {level} focal {j + 1}: kernel has {w.shape[0]} taps, config "
                              f"says {spec.size}")

@@ -5,6 +5,14 @@ A fixture folder holds ``meta.json`` (the official constructor ``config``, ``n_p
 ``network.npz`` (eval-mode module inputs/outputs and logits) and ``train_step.npz`` (one
 training-mode step: loss, logits, gradients, BatchNorm statistics; :func:`check_train_step`).
 See ``scripts/check_parity.py``.
+
+Every check, of every kind, is one :class:`Check` made by :func:`compare` under one rule
+(:class:`Tolerance`): with ``err = ||ours - ref||`` and ``ref = ||reference||`` in the check's
+norm, it passes when ``err <= rtol * ref``, or, for a tensor that is zero up to rounding
+(``ref < atol``), when ``err <= atol``. The eval-mode checks (operators, modules, logits) use
+the max norm (the largest absolute value) at ``rtol`` = :data:`EVAL_RTOL`; the training step
+uses the L2 norm per tensor at :data:`STEP_RTOL`, with the absolute floor :data:`GRAD_ATOL` for
+gradients only.
 """
 
 from __future__ import annotations
@@ -13,14 +21,16 @@ import dataclasses
 import json
 import pathlib
 from types import SimpleNamespace
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sfpnet_jax.model import structure
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.model.official import export_state_dict, load_official
 from sfpnet_jax.model.sfpnet import SFPNet, Switches, count_params, positional_embedding
+from sfpnet_jax.official.convert import export_state_dict, load_official
 from sfpnet_jax.sparse import ops, tables
 from sfpnet_jax.sparse.batch import FrameVoxels, build_batch, stack_for_devices
 from sfpnet_jax.sparse.spconv_layout import from_spconv
@@ -29,37 +39,96 @@ from sfpnet_jax.train.parallel import make_mesh, replicate, shard_batch
 from sfpnet_jax.train.state import TrainState
 from sfpnet_jax.train.step import create_model, make_grad_step
 
-# Captured official modules -> (path of our module, U-Net level of its output).
-NETWORK_MODULES = {
-    "input_conv": (("input_conv",), 0),
-    "unet.blocks": (("unet", "blocks"), 0),
-    "unet.focalblk": (("unet", "focalblk"), 0),
-    "unet.conv": (("unet", "conv"), 1),
-    "unet.u.focalblk": (("unet", "u", "focalblk"), 1),
-    "unet.u.u.u.u.focalblk": (("unet", "u", "u", "u", "u", "focalblk"), 4),
-    "unet.deconv": (("unet", "deconv"), 0),
-    "unet.blocks_tail": (("unet", "blocks_tail"), 0),
-}
+NETWORK_MODULES = ("input_conv", "unet.blocks", "unet.focalblk", "unet.conv", "unet.u.focalblk",
+                   "unet.u.u.u.u.focalblk", "unet.deconv", "unet.blocks_tail")
+"""The authors' modules whose outputs ``network.npz`` may hold (``<name>.out.features`` and
+``.indices``); the same names are this model's module paths (:mod:`sfpnet_jax.model.structure`)."""
+
+EVAL_RTOL = 1e-4
+"""Eval mode: max |ours - ref| <= EVAL_RTOL * max |ref| per operator / module output."""
+STEP_RTOL = 1e-4
+"""Training step: relative L2 error per tensor. The official float32 arithmetic supports ~1e-4
+(measured on the shared fixture: loss 0, logits 2.5e-6, statistics 3e-7, gradients <= 1.4e-5)."""
+GRAD_ATOL = 1e-6
+"""Training step: the absolute L2 floor for a gradient that is zero up to rounding (reference
+L2 norm below it). The SFP blocks' ``fc2`` biases are followed by a BatchNorm that removes any
+per-channel shift, so their exact gradient is 0 and both sides hold rounding noise (2e-10 ..
+4e-8 L2 on the fixture, differing by as much): such a tensor has no meaningful relative error.
+1e-6 lies 25x above that noise and 200x below the smallest non-zero gradient tensor of the
+fixture (2e-4 L2), which is therefore still judged relatively."""
+ZERO_NOTE = "zero: abs floor"
+"""The note of a check decided by the absolute floor."""
+TRAIN_STEP_FILE = "train_step.npz"
+
+
+@dataclasses.dataclass(frozen=True)
+class Tolerance:
+    """The pass rule of one check: ``err <= rtol * ref``; where ``ref < atol`` (zero up to
+    rounding), ``err <= atol`` instead. ``atol`` 0: relative only (an all-zero reference then
+    needs an exact zero)."""
+
+    rtol: float = EVAL_RTOL
+    atol: float = 0.0
+
+    def allowed(self, ref: float) -> float:
+        """The largest error that passes against a reference of norm ``ref``."""
+        return self.atol if ref < self.atol else self.rtol * ref
+
+    def on_floor(self, ref: float) -> bool:
+        return ref < self.atol
 
 
 @dataclasses.dataclass
 class Check:
+    """One compared quantity.
+
+    kind: ``count`` (parameter count), ``operator``, ``module``, ``logits`` (eval mode) or
+    ``loss``, ``logits``, ``grad``, ``stats`` (training step: ``mode`` says which);
+    norm: ``max`` (largest absolute value) or ``l2``; err: ``||ours - ref||``; ref:
+    ``||ref||``; allowed: the largest passing ``err`` (:meth:`Tolerance.allowed`)."""
+
     name: str
-    max_abs: float
-    max_rel: float
+    kind: str
+    norm: str
+    err: float
+    ref: float
+    allowed: float
     ok: bool
     note: str = ""
+    mode: str = "eval"
+
+    @property
+    def rel(self) -> float:
+        """``err / ref`` (0 for two zeros, inf for an error against a zero reference)."""
+        return self.err / self.ref if self.ref > 0 else (0.0 if self.err == 0 else np.inf)
+
+    def __str__(self) -> str:
+        return (f"{self.name}: {self.norm} err {self.err:.3e} (rel {self.rel:.3e}, allowed "
+                f"{self.allowed:.3e}) {'ok' if self.ok else 'MISMATCH'}{' ' + self.note if self.note else ''}")
 
 
-def _check(name: str, got: np.ndarray, want: np.ndarray, rtol: float) -> Check:
+_NORMS = {"max": lambda a: float(np.abs(a).max()) if a.size else 0.0,
+          "l2": lambda a: float(np.linalg.norm(a))}
+
+
+def compare(name: str, kind: str, got, want, tol: Tolerance, norm: str = "max",
+            mode: str = "eval") -> Check:
+    """``got`` against the reference ``want`` under ``tol`` in ``norm`` (float64 arithmetic)."""
+    size = _NORMS[norm]
     got = np.asarray(got, np.float64)
     want = np.asarray(want, np.float64)
     if got.shape != want.shape:
-        return Check(name, np.inf, np.inf, False, f"shape {got.shape} vs {want.shape}")
-    err = float(np.abs(got - want).max()) if got.size else 0.0
-    scale = float(np.abs(want).max()) if want.size else 0.0
-    rel = err / scale if scale > 0 else err
-    return Check(name, err, rel, rel <= rtol)
+        return Check(name, kind, norm, np.inf, size(want), 0.0, False,
+                     f"shape {got.shape} vs {want.shape}", mode)
+    err, ref = size(got - want), size(want)
+    allowed = tol.allowed(ref)
+    return Check(name, kind, norm, err, ref, allowed, bool(err <= allowed),
+                 ZERO_NOTE if tol.on_floor(ref) else "", mode)
+
+
+def failed(name: str, kind: str, norm: str, ref: float, note: str, mode: str = "eval") -> Check:
+    """A failing line for a quantity present on one side only."""
+    return Check(name, kind, norm, np.inf, ref, 0.0, False, note, mode)
 
 
 def _key(c: np.ndarray) -> np.ndarray:
@@ -87,8 +156,11 @@ def load_meta(fixture: str | pathlib.Path) -> dict:
     return json.loads((pathlib.Path(fixture) / "meta.json").read_text())
 
 
-def check_operators(fixture: str | pathlib.Path, rtol: float = 1e-4) -> list[Check]:
+# ---- eval mode ---------------------------------------------------------------------------------
+
+def check_operators(fixture: str | pathlib.Path, rtol: float = EVAL_RTOL) -> list[Check]:
     """Single operators of ``operators.npz`` (submanifold k present, strided conv, inverse)."""
+    tol = Tolerance(rtol)
     path = pathlib.Path(fixture) / "operators.npz"
     with np.load(path) as z:
         d = {k: z[k] for k in z.files}
@@ -106,28 +178,29 @@ def check_operators(fixture: str | pathlib.Path, rtol: float = 1e-4) -> list[Che
             hrb = tables.subm_rulebook(tables.neighbor_table(coords, spec), spec)
             rb = ops.Rulebook(*map(jnp.asarray, (hrb.in_rows, hrb.out_rows, hrb.kernel)))
             y = ops.subm_conv(x, kernel, rb, spec, bias)
-        out.append(_check(name, y, d[f"{name}.out"], rtol))
+        out.append(compare(name, "operator", y, d[f"{name}.out"], tol))
     if "down.weight" in d:
         coarse, parent, kidx = tables.downsample(coords)
         hrb = tables.down_rulebook(parent, kidx, len(coords), len(coarse))
         rb = ops.Rulebook(*map(jnp.asarray, (hrb.in_rows, hrb.out_rows, hrb.kernel)))
         down = np.asarray(ops.down_conv(x, jnp.asarray(from_spconv(d["down.weight"])), rb, len(coarse)))
         rows = match_rows(coarse, d["down.out.indices"])
-        out.append(_check("down", down[rows], d["down.out.features"], rtol))
+        out.append(compare("down", "operator", down[rows], d["down.out.features"], tol))
         if "up.weight" in d:
             xc = np.zeros_like(down)
             xc[rows] = d["down.out.features"]
             up = ops.up_conv(jnp.asarray(xc), jnp.asarray(from_spconv(d["up.weight"])), rb, len(coords))
-            out.append(_check("up", np.asarray(up)[match_rows(coords, d["up.out.indices"])],
-                              d["up.out.features"], rtol))
+            out.append(compare("up", "operator", np.asarray(up)[match_rows(coords, d["up.out.indices"])],
+                               d["up.out.features"], tol))
     return out
 
 
 def check_network(fixture: str | pathlib.Path, checkpoint: str | pathlib.Path | None = None,
-                  rtol: float = 1e-4, cfg: SFPNetConfig | None = None) -> list[Check]:
+                  rtol: float = EVAL_RTOL, cfg: SFPNetConfig | None = None) -> list[Check]:
     """Whole model in eval mode: captured module outputs and logits of ``network.npz``.
 
     ``cfg``: the model config (e.g. inferred from the checkpoint); None: ``meta.json``'s."""
+    tol = Tolerance(rtol)
     fixture = pathlib.Path(fixture)
     if cfg is None:
         cfg = SFPNetConfig.from_official(load_meta(fixture)["config"])
@@ -157,94 +230,44 @@ def check_network(fixture: str | pathlib.Path, checkpoint: str | pathlib.Path | 
         # The exact input of the first conv: point features + the float32 sinusoidal embedding.
         x_in = np.asarray(jnp.concatenate([jnp.asarray(feats), positional_embedding(jnp.asarray(feats[:, :3]))], -1))
         rows = match_rows(coords, d["input_conv.in.indices"])
-        out.append(_check("input_conv.in (embedding)", x_in[rows], d["input_conv.in.features"], rtol))
-    for name, (path, level) in NETWORK_MODULES.items():
+        out.append(compare("input_conv.in (embedding)", "module", x_in[rows], d["input_conv.in.features"], tol))
+    for name in NETWORK_MODULES:
         if f"{name}.out.features" not in d:
             continue
-        node = inter
+        module, level = structure.parse_module(name.split("."))
         try:
-            for p in path:
-                node = node[p]
+            ours = np.asarray(structure.lookup(inter, structure.module_path(module, level))["__call__"][0])
         except KeyError:
-            out.append(Check(name, np.inf, np.inf, False, "module missing in this config"))
+            out.append(failed(name, "module", "max", 0.0, "module missing in this config"))
             continue
-        ours = np.asarray(node["__call__"][0])
-        lvl = batch.levels[level]
+        lvl = batch.levels[structure.module_output_level(module, level)]
         n = int(np.asarray(lvl.valid).sum())
         rows = match_rows(np.asarray(lvl.coords)[:n], renumber(d[f"{name}.out.indices"]))
-        out.append(_check(name, ours[rows], d[f"{name}.out.features"], rtol))
+        out.append(compare(name, "module", ours[rows], d[f"{name}.out.features"], tol))
     lvl0 = batch.levels[0]
     n0 = int(np.asarray(lvl0.valid).sum())
     rows = match_rows(np.asarray(lvl0.coords)[:n0], renumber(coords))
-    out.append(_check("logits", np.asarray(logits)[rows], d["logits"], rtol))
+    out.append(compare("logits", "logits", np.asarray(logits)[rows], d["logits"], tol))
     return out
 
 
 def check_param_count(fixture: str | pathlib.Path, cfg: SFPNetConfig | None = None) -> Check:
-    """Trainable parameters of ``cfg`` (None: ``meta.json``'s config) against ``meta.json``'s count."""
+    """Trainable parameters of ``cfg`` (None: ``meta.json``'s config) against ``meta.json``'s
+    count (exact: a tolerance of 0)."""
     meta = load_meta(fixture)
     n = count_params(cfg if cfg is not None else SFPNetConfig.from_official(meta["config"]))
     want = int(meta["n_params"])
-    return Check("n_params", abs(n - want), abs(n - want) / max(want, 1), n == want,
-                 f"ours {n:,} vs official {want:,}")
+    c = compare("n_params", "count", np.float64(n), np.float64(want), Tolerance(rtol=0.0))
+    return dataclasses.replace(c, note=f"ours {n:,} vs official {want:,}")
 
 
 # ---- training mode: one step's loss, logits, gradients and BatchNorm statistics -------------
 
-TRAIN_STEP_FILE = "train_step.npz"
-ZERO_NOTE = "zero: abs floor"
-
-
-@dataclasses.dataclass(frozen=True)
-class StepTolerance:
-    """The pass rule of :func:`check_train_step`, per tensor (the loss is a 1-element tensor).
-
-    With ``err = ||ours - ref||_2`` and ``ref = ||reference||_2``:
-
-    * a line passes when ``err <= rtol * ref`` (relative L2 per tensor). The official float32
-      arithmetic supports ~1e-4 (measured on the shared fixture: loss 0, logits 2.5e-6,
-      statistics 3e-7, gradients <= 1.1e-5);
-    * except a gradient that is zero up to rounding, ``ref < grad_atol``: it passes when
-      ``err <= grad_atol`` (an absolute floor; such a tensor has no meaningful relative error).
-      The SFP blocks' ``fc2`` biases are followed by a BatchNorm that removes any per-channel
-      shift, so their exact gradient is 0 and both sides hold rounding noise (2e-10 .. 4e-8 L2
-      on the fixture, differing by as much). ``grad_atol`` = 1e-6 lies 25x above that noise and
-      200x below the smallest non-zero gradient tensor of the fixture (2e-4 L2), which is
-      therefore still judged relatively.
-    """
-
-    rtol: float = 1e-4
-    grad_atol: float = 1e-6
-
-
-@dataclasses.dataclass
-class StepCheck:
-    """One line of the training-mode table."""
-
-    name: str
-    kind: str            # "loss", "logits", "grad" or "stats"
-    err: float           # ||ours - ref||_2
-    ref: float           # ||ref||_2
-    tol: float           # the allowed err (see StepTolerance)
-    ok: bool
-    note: str = ""
-
-    @property
-    def rel(self) -> float:
-        return self.err / self.ref if self.ref > 0 else (0.0 if self.err == 0 else np.inf)
-
-
-def _step_check(name: str, kind: str, got, want, tol: StepTolerance) -> StepCheck:
-    got = np.asarray(got, np.float64)
-    want = np.asarray(want, np.float64)
-    if got.shape != want.shape:
-        return StepCheck(name, kind, np.inf, float(np.linalg.norm(want)), 0.0, False,
-                         f"shape {got.shape} vs {want.shape}")
-    err = float(np.linalg.norm(got - want))
-    ref = float(np.linalg.norm(want))
-    zero = kind == "grad" and ref < tol.grad_atol
-    allowed = tol.grad_atol if zero else tol.rtol * ref
-    return StepCheck(name, kind, err, ref, allowed, bool(err <= allowed), ZERO_NOTE if zero else "")
+def step_tolerances(rtol: float = STEP_RTOL, grad_atol: float = GRAD_ATOL) -> dict[str, Tolerance]:
+    """The training step's rule per kind: relative L2 everywhere, the absolute floor for
+    gradients only (the loss, logits and statistics have no zero-up-to-rounding tensors)."""
+    return {"loss": Tolerance(rtol), "logits": Tolerance(rtol), "grad": Tolerance(rtol, grad_atol),
+            "stats": Tolerance(rtol)}
 
 
 def train_step_outputs(fixture: str | pathlib.Path, checkpoint: str | pathlib.Path | None = None,
@@ -260,7 +283,7 @@ def train_step_outputs(fixture: str | pathlib.Path, checkpoint: str | pathlib.Pa
     Returns the keys of ``train_step.npz`` in the authors' names and layouts (``loss``,
     ``logits`` in the fixture's row order, ``grad.<name>``, ``stats.<BN name>.running_mean|
     running_var``); gradients and statistics go through the weights' converter, inverted
-    (:func:`~sfpnet_jax.model.official.export_state_dict`).
+    (:func:`~sfpnet_jax.official.convert.export_state_dict`).
     """
     fixture = pathlib.Path(fixture)
     if cfg is None:
@@ -307,58 +330,32 @@ def load_train_step(fixture: str | pathlib.Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files if k in ("loss", "logits") or k.startswith(("grad.", "stats."))}
 
 
-def compare_train_step(ours: dict[str, np.ndarray], ref: dict[str, np.ndarray],
-                       tol: StepTolerance = StepTolerance()) -> list[StepCheck]:
-    """One :class:`StepCheck` per reference tensor (loss, logits, gradients, statistics), and a
-    failing line for every tensor present on one side only."""
+def compare_train_step(ours: Mapping[str, np.ndarray], ref: Mapping[str, np.ndarray],
+                       tols: Mapping[str, Tolerance] | None = None) -> list[Check]:
+    """One L2 :class:`Check` per reference tensor (loss, logits, gradients, statistics; rule per
+    kind: ``tols``, default :func:`step_tolerances`), and a failing line for every tensor
+    present on one side only."""
+    tols = step_tolerances() if tols is None else tols
     out = []
     for key in ["loss", "logits"] + sorted(k for k in ref if k.startswith("grad.")) \
             + sorted(k for k in ref if k.startswith("stats.")):
         kind = key.split(".")[0]
         if key not in ref:
-            out.append(StepCheck(key, kind, np.inf, 0.0, 0.0, False, "missing from the reference"))
+            out.append(failed(key, kind, "l2", 0.0, "missing from the reference", "train"))
         elif key not in ours:
-            out.append(StepCheck(key, kind, np.inf, float(np.linalg.norm(ref[key])), 0.0, False,
-                                 "not in this model"))
+            out.append(failed(key, kind, "l2", float(np.linalg.norm(ref[key])), "not in this model", "train"))
         else:
-            out.append(_step_check(key, kind, ours[key], ref[key], tol))
+            out.append(compare(key, kind, ours[key], ref[key], tols[kind], "l2", "train"))
     for key in sorted(set(ours) - set(ref)):
-        out.append(StepCheck(key, key.split(".")[0], np.inf, 0.0, 0.0, False, "no reference value"))
+        out.append(failed(key, key.split(".")[0], "l2", 0.0, "no reference value", "train"))
     return out
 
 
 def check_train_step(fixture: str | pathlib.Path, checkpoint: str | pathlib.Path | None = None,
-                     cfg: SFPNetConfig | None = None, tol: StepTolerance = StepTolerance()
-                     ) -> list[StepCheck]:
+                     cfg: SFPNetConfig | None = None, tols: Mapping[str, Tolerance] | None = None
+                     ) -> list[Check]:
     """Training mode against ``train_step.npz``: the loss, the training-mode logits, every
     parameter's gradient and every BatchNorm running statistic after the step, one
-    :class:`StepCheck` each (rule: :class:`StepTolerance`). A tensor present on one side only
-    is a failing line. See :func:`train_step_outputs` for what runs."""
-    return compare_train_step(train_step_outputs(fixture, checkpoint, cfg), load_train_step(fixture), tol)
-
-
-def format_step_table(checks: list[StepCheck]) -> str:
-    """The training-mode table, one line per tensor."""
-    lines = [f"{'training-mode check':64s} {'rel L2 err':>10s} {'L2 err':>10s} {'|ref| L2':>10s} "
-             f"{'allowed':>10s}  result"]
-    for c in checks:
-        lines.append(f"{c.name:64s} {c.rel:10.2e} {c.err:10.2e} {c.ref:10.2e} {c.tol:10.2e}  "
-                     f"{'ok' if c.ok else 'MISMATCH'}{' ' + c.note if c.note else ''}")
-    return "\n".join(lines)
-
-
-def summarize_step_checks(checks: list[StepCheck]) -> str:
-    """Per kind: lines, failures and the worst relative error (zero gradients apart)."""
-    lines = [f"{'kind':8s} {'lines':>6s} {'failed':>6s} {'worst rel L2':>12s}  {'worst line'}"]
-    for kind in ("loss", "logits", "grad", "stats"):
-        cs = [c for c in checks if c.kind == kind]
-        if not cs:
-            continue
-        rel = [c for c in cs if c.note != ZERO_NOTE] or cs
-        worst = max(rel, key=lambda c: c.rel)
-        zero = [c for c in cs if c.note == ZERO_NOTE]
-        extra = (f"; {len(zero)} zero up to rounding, on the abs floor (max L2 err "
-                 f"{max(c.err for c in zero):.1e})" if zero else "")
-        lines.append(f"{kind:8s} {len(cs):6d} {sum(not c.ok for c in cs):6d} {worst.rel:12.2e}  "
-                     f"{worst.name}{extra}")
-    return "\n".join(lines)
+    :class:`Check` each (rule: :func:`step_tolerances`). A tensor present on one side only is
+    a failing line. See :func:`train_step_outputs` for what runs."""
+    return compare_train_step(train_step_outputs(fixture, checkpoint, cfg), load_train_step(fixture), tols)
