@@ -253,3 +253,31 @@ def test_focal_dilation_is_an_explicit_option():
     assert b.kernels_per_level() == SFPNetConfig(**small, **PLAIN).kernels_per_level()
     diffs = config_differences(SFPNetConfig(**small, **DILATED), a)
     assert len(diffs) == 3 and "dil 2x2x1" in diffs[0]
+
+
+# ---- the key mapping: every key spelled exactly as the authors' module tree --------------------
+
+def test_official_keys_round_trip_through_the_model_structure(official_small):
+    from sfpnet_jax.official.convert import official_name, parse_official_key
+
+    sd = read_state_dict(official_small / "state_dict.npz")
+    for key in sd:
+        v = parse_official_key(key)
+        assert (v is None) == key.endswith("num_batches_tracked")
+        if v is not None:
+            assert official_name(v) == key
+
+
+@pytest.mark.parametrize("bad", ["linear.0", "linear.weight.extra", "unet.blocks.block0.conv_branch.0.weight.bias",
+                                 "unet.focalblk.modulation.focal_layers.0.ctx.0", "unet.blocks.0.conv_branch.0.bias",
+                                 "unet.blocks.block00.conv_branch.2.weight", "unet.conv.1.weight",
+                                 "input_conv.weight", "unet.focalblk.fc1.weight"])
+def test_malformed_keys_are_unknown(official_small, bad, tmp_path):
+    """A key that only resembles one of the authors' (a loose reading once loaded ``linear.0``
+    as the classifier's bias) is an unknown key."""
+    sd = read_state_dict(official_small / "state_dict.npz")
+    cfg = meta_config(official_small)
+    value = sd["linear.bias"]
+    with pytest.raises(CheckpointMismatch, match=r"1 unknown key\(s\): " + bad.replace(".", r"\.")) as info:
+        convert_state_dict(dict(sd, **{bad: value}), cfg, report_dir=tmp_path)
+    assert info.value.unknown == [f"{bad} {value.shape}"] and not info.value.missing

@@ -65,3 +65,31 @@ def test_train_step_check_reports_missing_tensors(step_fixture):
     failed = {c.name: c.note for c in parity.compare_train_step({k: v for k, v in ours.items() if k != key}, ref)
               if not c.ok}
     assert failed == {key: "not in this model"}
+
+
+# ---- one comparison rule for every check kind ---------------------------------------------------
+
+def test_one_rule_for_eval_and_step_checks():
+    ref = np.array([3.0, -4.0])
+    # max norm (eval mode): err = max |d|, ref = max |ref|
+    c = parity.compare("op", "operator", ref + [0.0, 3.9e-4], ref, parity.Tolerance(1e-4))
+    assert (c.norm, c.err, c.ref, c.allowed, c.ok) == ("max", pytest.approx(3.9e-4), 4.0, pytest.approx(4e-4), True)
+    assert not parity.compare("op", "operator", ref + [0.0, 4.1e-4], ref, parity.Tolerance(1e-4)).ok
+    # L2 (training step): ||ref|| = 5
+    c = parity.compare("g", "grad", ref + [3e-4, 3.9e-4], ref, parity.Tolerance(1e-4, 1e-6), "l2", "train")
+    assert (c.err, c.ref, c.allowed, c.ok, c.note) == (pytest.approx(np.hypot(3e-4, 3.9e-4)), 5.0,
+                                                       pytest.approx(5e-4), True, "")
+    assert not parity.compare("g", "grad", ref + [3e-4, 4.1e-4], ref, parity.Tolerance(1e-4, 1e-6), "l2").ok
+    # a reference that is zero up to rounding is judged on the absolute floor, and says so
+    tiny = np.array([1e-9, 0.0])
+    c = parity.compare("g", "grad", tiny + 5e-7, tiny, parity.Tolerance(1e-4, 1e-6), "l2", "train")
+    assert c.ok and c.note == parity.ZERO_NOTE and c.allowed == 1e-6
+    assert not parity.compare("g", "grad", tiny + 1e-6, tiny, parity.Tolerance(1e-4, 1e-6), "l2").ok
+    # without a floor an all-zero reference needs an exact zero
+    assert not parity.compare("z", "module", [1e-12], [0.0], parity.Tolerance(1e-4)).ok
+    assert parity.compare("z", "module", [0.0], [0.0], parity.Tolerance(1e-4)).ok
+    bad = parity.compare("s", "module", np.zeros(3), np.zeros(2), parity.Tolerance(1e-4))
+    assert not bad.ok and "shape" in bad.note
+    tols = parity.step_tolerances(2e-4, 3e-6)
+    assert tols["grad"] == parity.Tolerance(2e-4, 3e-6)
+    assert all(tols[k] == parity.Tolerance(2e-4) for k in ("loss", "logits", "stats"))
