@@ -281,3 +281,16 @@ def test_malformed_keys_are_unknown(official_small, bad, tmp_path):
     with pytest.raises(CheckpointMismatch, match=r"1 unknown key\(s\): " + bad.replace(".", r"\.")) as info:
         convert_state_dict(dict(sd, **{bad: value}), cfg, report_dir=tmp_path)
     assert info.value.unknown == [f"{bad} {value.shape}"] and not info.value.missing
+
+
+def test_conversion_needs_only_the_model_and_the_engine():
+    """Layering: reading, config inference and conversion import neither the training loop nor
+    the data pipeline (the parity module does: it checks the training step)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, sfpnet_jax.official.convert, sfpnet_jax.model.structure; "
+            "print(sorted(m for m in sys.modules if m.startswith(('sfpnet_jax.train', 'sfpnet_jax.data'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
