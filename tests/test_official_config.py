@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from sfpnet_jax import parity
 from sfpnet_jax.model.config import PAPER_CONFIG, SFPNetConfig
-from sfpnet_jax.model.official import (SHOWN_PER_KIND, CheckpointMismatch, config_differences,
-                                       convert_state_dict, export_state_dict, infer_config,
-                                       official_shapes, read_state_dict, resolve_config)
 from sfpnet_jax.model.sfpnet import param_shapes
+from sfpnet_jax.official import parity
+from sfpnet_jax.official.config import config_differences, infer_config, resolve_config
+from sfpnet_jax.official.convert import SHOWN_PER_KIND, convert_state_dict, export_state_dict, official_shapes
+from sfpnet_jax.official.state_dict import CheckpointMismatch, read_state_dict
 from sfpnet_jax.sparse.tables import KernelSpec
 
 
@@ -96,7 +96,7 @@ def test_parity_with_the_inferred_config_alone(official_small, official_pth):
     ckpt = official_pth
     cfg = infer_config(read_state_dict(ckpt))
     checks = parity.check_network(official_small, ckpt, cfg=cfg) + [parity.check_param_count(official_small, cfg)]
-    bad = [(c.name, c.max_rel, c.note) for c in checks if not c.ok]
+    bad = [str(c) for c in checks if not c.ok]
     assert not bad, bad
     assert len(checks) >= 11
 
@@ -253,3 +253,44 @@ def test_focal_dilation_is_an_explicit_option():
     assert b.kernels_per_level() == SFPNetConfig(**small, **PLAIN).kernels_per_level()
     diffs = config_differences(SFPNetConfig(**small, **DILATED), a)
     assert len(diffs) == 3 and "dil 2x2x1" in diffs[0]
+
+
+# ---- the key mapping: every key spelled exactly as the authors' module tree --------------------
+
+def test_official_keys_round_trip_through_the_model_structure(official_small):
+    from sfpnet_jax.official.convert import official_name, parse_official_key
+
+    sd = read_state_dict(official_small / "state_dict.npz")
+    for key in sd:
+        v = parse_official_key(key)
+        assert (v is None) == key.endswith("num_batches_tracked")
+        if v is not None:
+            assert official_name(v) == key
+
+
+@pytest.mark.parametrize("bad", ["linear.0", "linear.weight.extra", "unet.blocks.block0.conv_branch.0.weight.bias",
+                                 "unet.focalblk.modulation.focal_layers.0.ctx.0", "unet.blocks.0.conv_branch.0.bias",
+                                 "unet.blocks.block00.conv_branch.2.weight", "unet.conv.1.weight",
+                                 "input_conv.weight", "unet.focalblk.fc1.weight"])
+def test_malformed_keys_are_unknown(official_small, bad, tmp_path):
+    """A key that only resembles one of the authors' (a loose reading once loaded ``linear.0``
+    as the classifier's bias) is an unknown key."""
+    sd = read_state_dict(official_small / "state_dict.npz")
+    cfg = meta_config(official_small)
+    value = sd["linear.bias"]
+    with pytest.raises(CheckpointMismatch, match=r"1 unknown key\(s\): " + bad.replace(".", r"\.")) as info:
+        convert_state_dict(dict(sd, **{bad: value}), cfg, report_dir=tmp_path)
+    assert info.value.unknown == [f"{bad} {value.shape}"] and not info.value.missing
+
+
+def test_conversion_needs_only_the_model_and_the_engine():
+    """Layering: reading, config inference and conversion import neither the training loop nor
+    the data pipeline (the parity module does: it checks the training step)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, sfpnet_jax.official.convert, sfpnet_jax.model.structure; "
+            "print(sorted(m for m in sys.modules if m.startswith(('sfpnet_jax.train', 'sfpnet_jax.data'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
