@@ -33,6 +33,7 @@ import optax
 from flax.traverse_util import flatten_dict
 from jax.sharding import PartitionSpec as P
 
+from sfpnet_jax.model import structure
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.sparse import ops
 from sfpnet_jax.sparse.batch import Level, SparseBatch
@@ -110,8 +111,9 @@ def _kernel_rulebook(level: int, volume: int, focal_specs: Sequence[KernelSpec])
 
 def step_layers(model_cfg: SFPNetConfig, params: Any, batch: SparseBatch) -> list[dict]:
     """Every conv / linear / normalisation of the training step, read off the parameter tree
-    (one record per parameterised layer; level = nesting depth of ``u``) and sized on
-    ``batch`` (one device's batch, NumPy or device arrays).
+    (one record per parameterised layer, identified by :func:`sfpnet_jax.model.structure.parse`;
+    level = its 0-based U-Net level) and sized on ``batch`` (one device's batch, NumPy or device
+    arrays).
 
     Fields: level, group (table column), kind (subm/pointwise/down/up/dense/bn/ln), rows (the
     layer's valid rows), cap (its padded rows), cin, cout, volume, rulebook, pairs (real
@@ -128,50 +130,46 @@ def step_layers(model_cfg: SFPNetConfig, params: Any, batch: SparseBatch) -> lis
 
     out = []
     for path, leaf in flat.items():
-        # Parameter-path parsing: the module names of the path say which layer this is.
-        names = [str(p) for p in path]
-        if names[-1] not in ("kernel", "scale"):
+        v = structure.parse(path, "params")            # what this variable is, by meaning
+        if v.leaf not in ("kernel", "scale"):
             continue
-        lvl = names.count("u")
-        owner = names[-2]
-        rec = dict(path="/".join(names[:-1]), level=lvl, rows=n_valid[lvl], cap=caps[lvl])
-        if names[-1] == "scale":                       # BatchNorm or LayerNorm
+        lvl = v.level
+        rec = dict(path="/".join(v.path[:-1]), level=lvl, rows=n_valid[lvl], cap=caps[lvl])
+        if v.kind in ("bn", "ln"):
             c = leaf.shape[0]
-            is_ln = owner in ("ln", "norm1", "norm2")
-            if owner == "bn" and names[-3] == "deconv":    # UpPath normalises the coarse level
-                rec.update(level=lvl + 1, rows=n_valid[lvl + 1], cap=caps[lvl + 1])
-            rec.update(group="norm/act", kind="ln" if is_ln else "bn", cin=c, cout=c, flops=0)
+            lv = v.input_level                          # UpPath's BatchNorm normalises the coarse level
+            rec.update(level=lv, rows=n_valid[lv], cap=caps[lv])
+            rec.update(group="norm/act", kind=v.kind, cin=c, cout=c, flops=0)
             out.append(rec)
             continue
         shape = leaf.shape
-        if owner == "dense":                            # nn.Dense inside our Dense wrapper
+        if v.kind == "dense":
             cin, cout = shape
             rec.update(group="linear", kind="dense", cin=cin, cout=cout,
                        flops=2 * rec["rows"] * cin * cout)
-            if names[-2:] == ["dense", "kernel"] and "fc1" in names:
+            if v.layer == "fc1":
                 rec["gelu"] = cout                      # the MLP's GELU on the hidden layer
-        elif owner in ("conv", "deconv") and shape[0] == 8:
+        elif v.kind in ("down", "up"):                  # stride-2 kernel 2: one pair per fine voxel
             k, cin, cout = shape
             fine = lvl
-            kind = "down" if owner == "conv" else "up"
-            rec.update(group=kind, kind=kind, cin=cin, cout=cout, volume=8, rulebook="down",
+            rec.update(group=v.kind, kind=v.kind, cin=cin, cout=cout, volume=8, rulebook="down",
                        rows=n_valid[fine], cap=caps[fine], pairs=n_valid[fine],
                        coarse_cap=caps[fine + 1], flops=2 * n_valid[fine] * cin * cout)
-        else:
+        else:                                           # submanifold conv
             k, cin, cout = shape
-            if k == 1:
-                grp = "linear" if owner == "h" else "residual k3"
+            if v.kernel_size(model_cfg) == (1, 1, 1):
+                grp = "linear" if v.layer == "h" else "residual k3"
                 rec.update(group=grp, kind="pointwise", cin=cin, cout=cout, volume=1,
                            flops=2 * rec["rows"] * cin * cout)
             else:
                 focal = model_cfg.focal_kernels(lvl) if model_cfg.has_sfp_block(lvl) else ()
                 rb = _kernel_rulebook(lvl, k, focal)
                 pairs = real_pairs(lvl, rb) + n_valid[lvl]
-                is_focal = owner == "ctx"
+                is_focal = v.layer == "ctx"
                 grp = f"focal {rb}" if is_focal else "residual k3"
                 rec.update(group=grp, kind="subm", cin=cin, cout=cout, volume=k, rulebook=rb,
                            pairs=pairs, bias=is_focal, flops=2 * pairs * cin * cout,
-                           input_layer=names[0] == "input_conv")
+                           input_layer=v.module == structure.INPUT_CONV)
         out.append(rec)
     return out
 
