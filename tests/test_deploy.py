@@ -172,7 +172,7 @@ def test_bad_export_folders(exported, tmp_path):
     meta = json.loads((bad / "meta.json").read_text())
     meta["format_version"] = 0
     (bad / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(ExportError, match=r"old/meta\.json: format version 0, this runtime reads version 1"):
+    with pytest.raises(ExportError, match=r"old/meta\.json: format version 0, this runtime reads version 1 and 2"):
         Segmenter.load(bad)
     cut = tmp_path / "cut"
     shutil.copytree(out, cut)

@@ -2,12 +2,16 @@
 ``meta.json`` that lets :class:`~sfpnet_jax.deploy.runtime.Segmenter` run it without the model
 code.
 
-The exported function is eval-mode inference with the weights closed over as constants::
+The exported function is eval-mode inference with the weights as its leading arguments::
 
-    (feats, xyz, counts, rulebooks..., point_voxel) -> (voxel logits [V0, K] float32,
-                                                        point labels [P_cap] int32)
+    (*weights, feats, xyz, counts, rulebooks..., point_voxel) -> (voxel logits [V0, K] float32,
+                                                                  point labels [P_cap] int32)
 
-(inputs: :mod:`sfpnet_jax.deploy.host`). The point labels are
+(inputs: :mod:`sfpnet_jax.deploy.host`; ``weights``: the leaves of ``{"params", "batch_stats"}``
+in ``jax.tree_util`` order, stored once in ``weights.npz`` for all buckets). Weights as
+arguments rather than constants keep each program small (kilobytes instead of the model's size),
+so that the runtime's start (lowering the call wrapper, the compile-cache key and the cached
+executable, all proportional to the module) stays short. The point labels are
 ``argmax(softmax(logits)[point_voxel])``, exactly what :class:`~sfpnet_jax.train.evaluator.Evaluator`
 computes for one vote; padding points get label 0.
 
@@ -25,6 +29,7 @@ import json
 import pathlib
 import os
 import platform
+import shutil
 import subprocess
 import sys
 from typing import Any, Callable, Iterator, Mapping, Sequence
@@ -35,7 +40,7 @@ import numpy as np
 
 from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, default_capacities, input_names,
                                     make_buckets)
-from sfpnet_jax.deploy.runtime import FORMAT, FORMAT_VERSION, META_FILE
+from sfpnet_jax.deploy.runtime import AOT_DIR, FORMAT, FORMAT_VERSION, META_FILE, WEIGHTS_FILE
 from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches
@@ -44,8 +49,9 @@ from sfpnet_jax.sparse.batch import Level, SparseBatch
 from sfpnet_jax.sparse.ops import Rulebook
 
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "META_FILE", "layout_of", "conv_impl", "inference_fn",
-           "batch_from_inputs", "export_bucket", "export_model", "input_specs"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "META_FILE", "WEIGHTS_FILE", "layout_of", "conv_impl",
+           "inference_fn", "weights_of", "batch_from_inputs", "export_bucket", "export_model",
+           "input_specs"]
 
 
 def layout_of(cfg: SFPNetConfig, tile: int) -> Layout:
@@ -110,22 +116,51 @@ def batch_from_inputs(layout: Layout, bucket: Bucket, inputs: Sequence) -> Spars
                        point_voxel=inputs[-1], num_frames=1)
 
 
-def inference_fn(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket
-                 ) -> Callable[..., tuple[jax.Array, jax.Array]]:
-    """Eval-mode inference of ``bucket``'s inputs with ``variables`` closed over (constants):
-    ``(*inputs) -> (voxel logits [V0, K] float32, point labels [P] int32)``."""
+def weights_of(variables: Mapping[str, Any]) -> tuple[list[str], list[np.ndarray], Any]:
+    """The inference weights (``params`` and ``batch_stats``) as ``(names, arrays, treedef)``:
+    the leaves in ``jax.tree_util`` order, named by their key path (``params/...``)."""
+    tree = {k: v for k, v in variables.items() if k in ("params", "batch_stats")}
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
+    names = ["/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path) for path, _ in leaves]
+    return names, [np.asarray(x) for _, x in leaves], treedef
+
+
+def _apply_fn(cfg: SFPNetConfig, layout: Layout, bucket: Bucket):
+    """``(variables, *inputs) -> (voxel logits, point labels)``: eval-mode inference."""
     model = SFPNet(cfg)
-    variables = {k: jax.tree_util.tree_map(jnp.asarray, v) for k, v in variables.items()
-                 if k in ("params", "batch_stats")}
     switches = Switches.full(cfg.focal_level)
 
-    def infer(*inputs):
+    def infer(variables, *inputs):
         batch = batch_from_inputs(layout, bucket, inputs)
         logits = model.apply(variables, batch, switches, train=False)
         probs = jax.nn.softmax(logits.astype(jnp.float32), -1)
         # as the evaluator: padding points index the row past the end (probability 0)
         point_probs = jnp.take(probs, batch.point_voxel, axis=0, mode="fill", fill_value=0.0)
         return logits, jnp.argmax(point_probs, -1).astype(jnp.int32)
+
+    return infer
+
+
+def inference_fn(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket
+                 ) -> Callable[..., tuple[jax.Array, jax.Array]]:
+    """Eval-mode inference of ``bucket``'s inputs with ``variables`` closed over (constants):
+    ``(*inputs) -> (voxel logits [V0, K] float32, point labels [P] int32)`` (the ONNX export's
+    form: its weights become the model's initializers)."""
+    apply = _apply_fn(cfg, layout, bucket)
+    variables = {k: jax.tree_util.tree_map(jnp.asarray, v) for k, v in variables.items()
+                 if k in ("params", "batch_stats")}
+    return lambda *inputs: apply(variables, *inputs)
+
+
+def weighted_inference_fn(cfg: SFPNetConfig, treedef: Any, layout: Layout, bucket: Bucket
+                          ) -> Callable[..., tuple[jax.Array, jax.Array]]:
+    """Eval-mode inference with the weights as leading arguments (the exported form):
+    ``(*weights, *inputs)``, ``weights`` the leaves of :func:`weights_of` (``treedef``)."""
+    apply = _apply_fn(cfg, layout, bucket)
+    n = treedef.num_leaves
+
+    def infer(*args):
+        return apply(jax.tree_util.tree_unflatten(treedef, args[:n]), *args[n:])
 
     return infer
 
@@ -147,9 +182,9 @@ DEFAULT_IMPL = {"cpu": "scan", "cuda": "flat"}
 program on the 2-core CPU, docs/deploy.md), ``flat`` (no loops) on CUDA."""
 
 
-def _program(cfg, variables, layout, bucket, platforms: Sequence[str], impls: Mapping[str, str]):
+def _program(cfg, treedef, layout, bucket, platforms: Sequence[str], impls: Mapping[str, str]):
     def branch(p: str):
-        fn = inference_fn(with_conv_impl(cfg, impls[p]), variables, layout, bucket)
+        fn = weighted_inference_fn(with_conv_impl(cfg, impls[p]), treedef, layout, bucket)
 
         def run(*inputs):
             with conv_impl(impls[p]):          # tracing happens inside this call
@@ -165,7 +200,9 @@ def _program(cfg, variables, layout, bucket, platforms: Sequence[str], impls: Ma
 def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
                   *, platforms: Sequence[str] = ("cpu", "cuda"),
                   impl: str | Mapping[str, str] | None = None) -> tuple[bytes, tuple[str, ...]]:
-    """``(serialized jax.export program, platforms it holds)`` for one bucket.
+    """``(serialized jax.export program, platforms it holds)`` for one bucket; the program
+    takes the weights (:func:`weights_of` of ``variables``: only their shapes and dtypes are
+    used) as its leading arguments.
 
     ``impl``: the conv lowering, one for all platforms or per platform (default
     :data:`DEFAULT_IMPL`; with different lowerings the program picks its branch by platform,
@@ -177,14 +214,15 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
     bad = sorted({v for v in impls.values() if v not in _IMPLS})
     if bad:
         raise UserInputError(f"conv lowering must be one of {', '.join(_IMPLS)}, got {bad[0]!r}")
-    specs = input_specs(layout, bucket)
+    _, arrays, treedef = weights_of(variables)
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket)
     try:
-        exp = jax.export.export(_program(cfg, variables, layout, bucket, platforms, impls),
+        exp = jax.export.export(_program(cfg, treedef, layout, bucket, platforms, impls),
                                 platforms=platforms)(*specs)
     except Exception:  # noqa: BLE001  (a platform's lowering is unavailable here)
         if platforms == ("cpu",):
             raise
-        exp = jax.export.export(_program(cfg, variables, layout, bucket, ("cpu",), impls),
+        exp = jax.export.export(_program(cfg, treedef, layout, bucket, ("cpu",), impls),
                                 platforms=("cpu",))(*specs)
     return bytes(exp.serialize()), tuple(exp.platforms)
 
@@ -216,6 +254,14 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
     return model.SerializeToString()
 
 
+def _storable(a: np.ndarray) -> np.ndarray:
+    """``a`` as NumPy writes it: dtypes outside NumPy's own (bfloat16) as same-width unsigned
+    integers (the runtime views them back as the program's argument dtype)."""
+    if a.dtype.kind in "biuf":
+        return a
+    return a.view(np.dtype(f"u{a.dtype.itemsize}"))
+
+
 def onnx_input_names(layout: Layout) -> list[str]:
     """ONNX input names (``/`` is replaced by ``_``)."""
     return [n.replace("/", "_") for n in input_names(layout)]
@@ -244,7 +290,8 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                  source: str = "", dataset: str = "", scan_note: str = "",
                  model_config: Mapping[str, Any] | None = None, precompile: bool = False,
                  log=print) -> dict:
-    """Export ``variables`` to ``out``: ``bucket_<i>.jaxexport`` per bucket and ``meta.json``.
+    """Export ``variables`` to ``out``: ``bucket_<i>.jaxexport`` per bucket, the weights they
+    share (``weights.npz``, :func:`weights_of`) and ``meta.json``.
 
     ``scanned``: host tables of frames that size the buckets (:func:`host.make_buckets`);
     ``capacities``: level-0 capacities (default: :func:`host.default_capacities` of the scan);
@@ -258,12 +305,22 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     layout = layout_of(cfg, tile)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    for derived in (AOT_DIR, "xla_cache"):        # compiled from the programs replaced here
+        shutil.rmtree(out / derived, ignore_errors=True)
     rule = "given by --capacities"
     if not capacities:
         capacities = default_capacities([p.voxels[0] for p in scanned])
         rule = ("level-0 capacities: the median and 1.15x the maximum of the scanned frames' "
                 "voxel counts, rounded up to 256 (merged when within 20%)")
     buckets = make_buckets(scanned, capacities, layout)
+    names, arrays, _ = weights_of(variables)
+    keys = [f"w{i:04d}" for i in range(len(arrays))]
+    with open(out / WEIGHTS_FILE, "wb") as f:     # uncompressed: read back with one np.load
+        np.savez(f, **{k: _storable(a) for k, a in zip(keys, arrays)})
+    weights = {"file": WEIGHTS_FILE, "bytes": (out / WEIGHTS_FILE).stat().st_size,
+               "arrays": len(arrays), "keys": keys, "names": names,
+               "shapes": [list(a.shape) for a in arrays], "dtypes": [str(a.dtype) for a in arrays]}
+    log(f"wrote {len(arrays)} weight arrays -> {out / WEIGHTS_FILE} ({weights['bytes'] / 2**20:.1f} MiB)")
     entries = []
     for i, b in enumerate(buckets):
         data, plats = export_bucket(cfg, variables, layout, b, platforms=platforms, impl=impl)
@@ -287,7 +344,7 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         "layout": layout.to_json(), "input_names": input_names(layout),
         "conv_impl": impl if isinstance(impl, str) else dict(impl or DEFAULT_IMPL),
         "formats": list(formats), "onnx_inputs": onnx_input_names(layout) if "onnx" in formats else None,
-        "buckets": entries,
+        "weights": weights, "buckets": entries,
         "bucket_rule": {"capacities": rule,
                         "other_dimensions": "coarser levels' voxels, each rulebook's tiles and the "
                         "points: the capacity times the largest per-voxel ratio among the scanned "
@@ -306,8 +363,11 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     (out / META_FILE).write_text(json.dumps(meta, indent=1))
     if precompile:
         code = ("import sys; from sfpnet_jax.deploy import Segmenter; "
-                "print(Segmenter.load(sys.argv[1]).warmup())")
-        r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True)
+                "print(Segmenter.load(sys.argv[1]).warmup(save=True))")
+        # the export folder's own cache (not one the calling process configured)
+        env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+        r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True,
+                           env=env)
         if r.returncode:
             raise RuntimeError(f"precompiling {out} failed:\n{r.stderr[-3000:]}")
         log(f"compiled {len(buckets)} bucket(s) into {out / 'xla_cache'} in "

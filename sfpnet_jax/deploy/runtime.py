@@ -13,9 +13,12 @@ Flax, nor the model, nor the config system (ml_collections), nor orbax is import
 from __future__ import annotations
 
 import concurrent.futures
+import hashlib
 import json
 import pathlib
+import platform
 import time
+import warnings
 from typing import Any, Iterable, Iterator, Sequence
 
 import jax
@@ -25,12 +28,19 @@ from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, choose_bucket, pac
 from sfpnet_jax.errors import UserInputError
 
 FORMAT = "sfpnet-jax-export"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READS_VERSIONS = (1, 2)
+"""Version 2: the weights are arguments of every program, stored once in ``weights.npz``;
+version 1 (still read): the weights are constants inside each program."""
 META_FILE = "meta.json"
+WEIGHTS_FILE = "weights.npz"
+AOT_DIR = "aot"
+"""Compiled executables of the buckets for one kind of machine (``Segmenter.warmup(save=True)``,
+which ``experiments.export --precompile`` runs): ``aot/<bucket>-<key>.xla``."""
 _REQUIRED = ("format", "format_version", "class_names", "voxel_size", "point_range",
              "input_channels", "layout", "buckets")
 
-__all__ = ["ExportError", "Segmenter", "FORMAT", "FORMAT_VERSION", "META_FILE"]
+__all__ = ["ExportError", "Segmenter", "FORMAT", "FORMAT_VERSION", "META_FILE", "WEIGHTS_FILE"]
 
 
 class ExportError(UserInputError):
@@ -51,13 +61,106 @@ def _read_meta(root: pathlib.Path) -> dict:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ExportError(f"{path}: not an SFPNet export (format {meta.get('format') if isinstance(meta, dict) else None!r}, "
                           f"expected {FORMAT!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
+    if meta.get("format_version") not in READS_VERSIONS:
         raise ExportError(f"{path}: format version {meta.get('format_version')!r}, this runtime reads "
-                          f"version {FORMAT_VERSION}; re-export the model with this package")
+                          f"version {' and '.join(map(str, READS_VERSIONS))}; re-export the model "
+                          "with this package")
+    if meta["format_version"] >= 2 and not isinstance(meta.get("weights"), dict):
+        raise ExportError(f"{path}: missing field weights (format version {meta['format_version']})")
     missing = [k for k in _REQUIRED if k not in meta]
     if missing:
         raise ExportError(f"{path}: missing field(s) {', '.join(missing)}")
     return meta
+
+
+def _read_weights(root: pathlib.Path, meta: dict) -> list[np.ndarray]:
+    """The weight arrays of a version-2 export (``weights.npz``), in argument order."""
+    entry = meta.get("weights")
+    if not entry:
+        return []
+    file = root / str(entry.get("file", WEIGHTS_FILE))
+    if not file.is_file():
+        raise ExportError(f"{file}: missing (listed in {root / META_FILE})")
+    if "bytes" in entry and file.stat().st_size != int(entry["bytes"]):
+        raise ExportError(f"{file}: {file.stat().st_size} bytes, {root / META_FILE} says "
+                          f"{entry['bytes']} (truncated or replaced)")
+    keys = list(entry.get("keys") or [f"w{i:04d}" for i in range(int(entry.get("arrays", 0)))])
+    try:
+        with np.load(file, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise ExportError(f"{file}: holds no array {missing[0]!r} ({len(missing)} of "
+                                  f"{len(keys)} missing)")
+            return [z[k] for k in keys]
+    except ExportError:
+        raise
+    except Exception as e:  # noqa: BLE001  (zip / npy errors of a corrupt file)
+        raise ExportError(f"{file}: not a readable weights file ({type(e).__name__}: "
+                          f"{str(e)[:200]})") from None
+
+
+def _match_weights(file: pathlib.Path, exp: Any, weights: list[np.ndarray]) -> list[np.ndarray]:
+    """``weights`` checked against the program's leading arguments (shape, dtype width) and
+    viewed as their dtypes (bfloat16 is stored as uint16)."""
+    avals = exp.in_avals
+    if len(avals) < len(weights):
+        raise ExportError(f"{file}: takes {len(avals)} arguments, fewer than the {len(weights)} weights")
+    out = []
+    for i, (w, aval) in enumerate(zip(weights, avals)):
+        if tuple(w.shape) != tuple(aval.shape) or w.dtype.itemsize != aval.dtype.itemsize:
+            raise ExportError(f"{file}: weight {i} is {w.dtype}{list(w.shape)} in the weights file, "
+                              f"the program takes {aval.dtype}{list(aval.shape)} (mixed exports?)")
+        out.append(w if w.dtype == aval.dtype else w.view(aval.dtype))
+    return out
+
+
+def _cpu_identity() -> list[str]:
+    """The processor model and its feature flags (what XLA's CPU code generation targets)."""
+    try:
+        text = pathlib.Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return [platform.machine(), platform.processor()]
+    model = flags = ""
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key in ("model name", "cpu model") and not model:
+            model = value.strip()
+        elif key in ("flags", "Features") and not flags:
+            flags = " ".join(sorted(value.split()))
+    return [platform.machine(), model, flags]
+
+
+def machine_key() -> str:
+    """What a compiled executable is valid for: JAX and jaxlib versions, the backend (platform,
+    its version, the device kind) and, on CPU, the processor model and feature flags."""
+    import jaxlib  # noqa: PLC0415
+
+    dev = jax.devices()[0]
+    parts = [jax.__version__, jaxlib.__version__, dev.client.platform, dev.client.platform_version,
+             dev.device_kind]
+    if dev.platform == "cpu":
+        parts += _cpu_identity()
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+def _aot_file(root: pathlib.Path, name: str, program_sha: str) -> pathlib.Path:
+    key = hashlib.sha256(f"{machine_key()}\n{program_sha}".encode()).hexdigest()[:20]
+    return root / AOT_DIR / f"{name}-{key}.xla"
+
+
+def _load_compiled(file: pathlib.Path, exp: Any) -> Any:
+    """The compiled executable saved in ``file`` for program ``exp`` (a ``jax.stages.Compiled``
+    taking ``exp``'s arguments positionally)."""
+    from jax.experimental import serialize_executable  # noqa: PLC0415
+
+    if b"lapack" in bytes(exp.mlir_module_serialized):   # LAPACK calls: register their handlers
+        from jax._src.lax import linalg  # noqa: PLC0415  (what exp.call does before lowering)
+        linalg.initialize_lapack()
+    n = len(exp.in_avals)
+    in_tree = jax.tree_util.tree_structure((tuple(range(n)), {}))
+    out_tree = jax.tree_util.tree_structure(tuple(range(len(exp.out_avals))))
+    return serialize_executable.deserialize_and_load(file.read_bytes(), in_tree, out_tree)
 
 
 def _use_compile_cache(root: pathlib.Path, cache: str | bool) -> None:
@@ -77,7 +180,8 @@ class Segmenter:
     """An exported SFPNet, ready to segment frames (see the module doc)."""
 
     def __init__(self, root: pathlib.Path, meta: dict, programs: dict[str, Any],
-                 calls: dict[str, Any] | None = None, backend: str = "jax"):
+                 calls: dict[str, Any] | None = None, backend: str = "jax",
+                 weights: Sequence[Any] = ()):
         self.root = root
         self.meta = meta
         self.layout = Layout.from_json(meta["layout"])
@@ -88,8 +192,16 @@ class Segmenter:
         self.input_channels = int(meta["input_channels"])
         self.backend = backend
         self._exported = programs
+        self._weights = tuple(weights)          # on the device once, leading arguments of every call
         self._calls = calls if calls is not None else {name: jax.jit(exp.call) for name, exp in programs.items()}
+        self._program_sha: dict[str, str] = {}
+        self._aot_files: dict[str, pathlib.Path] = {}      # saved executables not yet submitted
+        self._pending: dict[str, tuple[pathlib.Path, concurrent.futures.Future]] = {}
+        self._loader: concurrent.futures.ThreadPoolExecutor | None = None
         self.load_seconds = 0.0
+        self.compiled_from: dict[str, str] = {}
+        """Per bucket, once its first call is resolved: ``"aot"`` (the saved executable),
+        ``"jit"`` (the program, compiled or fetched from the compile cache)."""
 
     @classmethod
     def load(cls, path: str | pathlib.Path, *, backend: str = "jax",
@@ -108,7 +220,13 @@ class Segmenter:
         for the paper configuration); with ``True`` (default) the compiled programs are kept in
         JAX's persistent compilation cache under ``DIR/xla_cache`` (where the process has not
         configured its own cache), so later starts skip the compile; a path: that folder;
-        ``False``: no cache. :meth:`warmup` compiles every bucket ahead of the first frame."""
+        ``False``: no cache. :meth:`warmup` compiles every bucket ahead of the first frame.
+
+        Where ``DIR/aot`` holds a bucket's executable compiled for this kind of machine
+        (:meth:`warmup` with ``save=True``, run by the export's ``--precompile``), a background
+        thread loads it during ``load`` and the first frames: no lowering, no cache lookup (the
+        start-up cost of the program path). One that does not load falls back to the program
+        with a warning."""
         t0 = time.perf_counter()
         root = pathlib.Path(path)
         meta = _read_meta(root)
@@ -124,7 +242,8 @@ class Segmenter:
             raise ExportError(f"backend must be 'jax' or 'onnxruntime', got {backend!r}")
         _use_compile_cache(root, compile_cache)
         backend = jax.default_backend()
-        programs = {}
+        weights = _read_weights(root, meta)
+        programs, shas = {}, {}
         for entry in meta["buckets"]:
             file = root / str(entry.get("file", ""))
             if not file.is_file():
@@ -142,18 +261,86 @@ class Segmenter:
             if backend not in plats:
                 raise ExportError(f"{file}: exported for {', '.join(plats)}, this process runs "
                                   f"on {backend}")
+            typed = _match_weights(file, exp, weights)
             programs[str(entry["name"])] = exp
+            shas[str(entry["name"])] = hashlib.sha256(data).hexdigest()
         if not programs:
             raise ExportError(f"{root / META_FILE}: lists no buckets")
-        seg = cls(root, meta, programs)
+        seg = cls(root, meta, programs, weights=jax.device_put(typed) if weights else ())
+        seg._program_sha = shas
+        seg._start_aot_loads()
         seg.load_seconds = time.perf_counter() - t0
         return seg
 
-    def warmup(self) -> float:
-        """Compile every bucket's program now (filling the compile cache); seconds taken."""
+    def _start_aot_loads(self) -> None:
+        """Load the saved executable of the smallest bucket (that of most frames) on a
+        background thread now, the other buckets' after the first frame (:meth:`_finish`: a
+        load would otherwise compete with that frame's run for the cores) or when a frame
+        needs one; :meth:`_call` waits for the one it needs."""
+        for b in sorted(self.buckets, key=lambda b: b.voxels[0]):
+            file = _aot_file(self.root, b.name, self._program_sha[b.name])
+            if file.is_file():
+                self._aot_files[b.name] = file
+        if self._aot_files:
+            self._loader = concurrent.futures.ThreadPoolExecutor(max_workers=1,
+                                                                 thread_name_prefix="sfpnet-aot")
+            self._submit_aot(next(iter(self._aot_files)))
+
+    def _submit_aot(self, name: str) -> None:
+        file = self._aot_files.pop(name)
+        self._pending[name] = (file, self._loader.submit(_load_compiled, file, self._exported[name]))
+
+    def _submit_remaining_aot(self) -> None:
+        for name in list(self._aot_files):
+            self._submit_aot(name)
+
+    def _call(self, name: str):
+        """The callable of bucket ``name``: its saved executable where one loaded, else the
+        jitted program."""
+        if name in self._aot_files:
+            self._submit_aot(name)
+        if name in self._pending:
+            file, future = self._pending.pop(name)
+            try:
+                self._calls[name] = future.result()
+                self.compiled_from[name] = "aot"
+            except Exception as e:  # noqa: BLE001  (XLA's errors of a stale or corrupt executable)
+                warnings.warn(f"{file}: compiled executable not loadable ({type(e).__name__}: "
+                              f"{str(e)[:200]}); compiling bucket {name} from its program instead",
+                              stacklevel=3)
+        self.compiled_from.setdefault(name, "jit")
+        return self._calls[name]
+
+    def warmup(self, save: bool = False) -> float:
+        """Compile every bucket's program now (filling the compile cache); seconds taken.
+
+        ``save``: also write each compiled executable to ``DIR/aot/<bucket>-<key>.xla`` (the
+        key: this machine kind, JAX version and the program, :func:`machine_key`), which later
+        loads on the same kind of machine use instead of lowering the program. Each file is
+        read back once to check it (an executable that JAX fetched from its compile cache does
+        not serialize completely, measured with JAX 0.10.2: such a bucket gets no file and a
+        warning; the export clears the cache before precompiling for that reason)."""
+        from jax.experimental import serialize_executable  # noqa: PLC0415
+
         t0 = time.perf_counter()
         for name, exp in self._exported.items():
-            self._calls[name].lower(*exp.in_avals).compile()
+            compiled = jax.jit(exp.call).lower(*exp.in_avals).compile()
+            if not save:
+                continue
+            file = _aot_file(self.root, name, self._program_sha[name])
+            file.parent.mkdir(exist_ok=True)
+            blob = serialize_executable.serialize(compiled)[0]
+            tmp = file.with_suffix(".tmp")
+            tmp.write_bytes(blob)
+            try:
+                _load_compiled(tmp, exp)
+            except Exception as e:  # noqa: BLE001
+                tmp.unlink()
+                warnings.warn(f"bucket {name}: its compiled executable does not load back "
+                              f"({type(e).__name__}: {str(e)[:200]}); no {file.name} written",
+                              stacklevel=2)
+                continue
+            tmp.replace(file)
         return time.perf_counter() - t0
 
     @classmethod
@@ -192,13 +379,23 @@ class Segmenter:
         bucket = choose_bucket(prep, self.buckets, self.layout)
         return prep, bucket, pack(prep, bucket, self.layout)
 
+    def _prepare_on_device(self, points: np.ndarray, name: str):
+        """:meth:`prepare`, with the inputs already copied to the device (the stream's host
+        thread does it while the previous frame runs)."""
+        prep, bucket, inputs = self.prepare(points, name)
+        if self.backend == "jax":
+            inputs = jax.device_put(inputs)
+        return prep, bucket, inputs
+
     def run(self, bucket: Bucket, inputs: Sequence[np.ndarray]) -> tuple[jax.Array, jax.Array]:
         """Dispatch the program of ``bucket`` (asynchronously): ``(voxel logits, point labels)``."""
-        return self._calls[bucket.name](*inputs)
+        return self._call(bucket.name)(*self._weights, *inputs)
 
     def _finish(self, prep: Prepared, outputs, return_probs: bool):
         logits, labels = outputs
         labels = np.asarray(labels)[:prep.num_points]
+        if self._aot_files:
+            self._submit_remaining_aot()
         if not return_probs:
             return labels
         z = np.asarray(logits)[:prep.voxels[0]].astype(np.float32)
@@ -215,7 +412,8 @@ class Segmenter:
     def segment_stream(self, frames: Iterable, *, return_probs: bool = False,
                        prefetch: int = 1) -> Iterator:
         """Segment ``frames`` (arrays, or ``(name, array)`` pairs) in order, preparing the
-        next ``prefetch`` frames on a host thread while the current one runs."""
+        next ``prefetch`` frames on a host thread (voxelization, tables, padding and the copy
+        to the device) while the current one runs."""
         it = iter(frames)
 
         def named(i, item):
@@ -235,7 +433,7 @@ class Segmenter:
                     return False
                 name, pts = named(index, item)
                 index += 1
-                pending.append(pool.submit(self.prepare, pts, name))
+                pending.append(pool.submit(self._prepare_on_device, pts, name))
                 return True
 
             for _ in range(1 + max(0, int(prefetch))):

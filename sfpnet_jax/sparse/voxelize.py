@@ -88,6 +88,27 @@ def _majority(voxel_of_point: np.ndarray, labels: np.ndarray, num_voxels: int) -
     return out.astype(np.int32)
 
 
+def _unique_rows(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(grid, axis=0, return_inverse=True)`` of ``[P, 3]`` int64 rows (sorted rows,
+    each row's index), through one int64 key per row: the key is monotone in the row's
+    lexicographic order, so the result is identical; a 1-D sort instead of a sort of row views.
+    Falls back to ``np.unique(axis=0)`` where the extent overflows int64 keys."""
+    lo = grid.min(axis=0)
+    ext = grid.max(axis=0) - lo + 1
+    if float(np.prod(ext.astype(np.float64))) >= 2.0**62:
+        coords, inverse = np.unique(grid, axis=0, return_inverse=True)
+        return coords, inverse.reshape(-1)
+    keys = (grid[:, 0] - lo[0]) * (ext[1] * ext[2]) + (grid[:, 1] - lo[1]) * ext[2] + (grid[:, 2] - lo[2])
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    first = np.empty(keys.shape[0], bool)
+    first[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+    inverse = np.empty(keys.shape[0], np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return grid[order[first]], inverse
+
+
 def voxelize(
     points: np.ndarray,
     voxel_size: float | Sequence[float],
@@ -145,8 +166,7 @@ def voxelize(
         org = np.zeros(3)
 
     grid = np.floor((xyz - org) / vs).astype(np.int64)
-    coords, inverse = np.unique(grid, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
+    coords, inverse = _unique_rows(grid)
     num_vox = coords.shape[0]
 
     if mode == "random":
@@ -160,8 +180,11 @@ def voxelize(
         vox_labels = None if labels is None else labels[chosen].astype(np.int32)
     else:
         counts = np.bincount(inverse, minlength=num_vox).astype(np.float64)[:, None]
-        sums = np.zeros((num_vox, points.shape[1] + 3), np.float64)
-        np.add.at(sums, inverse, np.concatenate([points.astype(np.float64), xyz], axis=1))
+        # per-column bincount: the same float64 additions in the same (point) order as
+        # np.add.at(sums, inverse, values), so bit for bit the same sums, several times faster
+        values = np.concatenate([points.astype(np.float64), xyz], axis=1)
+        sums = np.stack([np.bincount(inverse, weights=values[:, j], minlength=num_vox)
+                         for j in range(values.shape[1])], axis=1)
         feats = (sums[:, :-3] / counts).astype(np.float32)
         vox_xyz = (sums[:, -3:] / counts).astype(np.float32)
         vox_labels = None if labels is None else _majority(inverse, labels, num_vox)
