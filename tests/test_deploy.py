@@ -188,6 +188,15 @@ def test_bad_export_folders(exported, tmp_path):
     (cut / "bucket_0.jaxexport").unlink()
     with pytest.raises(ExportError, match=r"cut/bucket_0\.jaxexport: missing"):
         Segmenter.load(cut)
+    weights = tmp_path / "weights"
+    shutil.copytree(out, weights)
+    data = (weights / "weights.npz").read_bytes()
+    (weights / "weights.npz").write_bytes(data[:-100])
+    with pytest.raises(ExportError, match=r"weights/weights\.npz: \d+ bytes, .* says \d+ \(truncated"):
+        Segmenter.load(weights)
+    (weights / "weights.npz").unlink()
+    with pytest.raises(ExportError, match=r"weights/weights\.npz: missing"):
+        Segmenter.load(weights)
     (cut / "meta.json").write_text("{not json")
     with pytest.raises(ExportError, match=r"cut/meta\.json: not valid JSON"):
         Segmenter.load(cut)
@@ -214,6 +223,47 @@ def test_segmenter_in_a_fresh_process_imports_no_flax(exported, tmp_path):
     assert "IMPORTED []" in r.stdout, r.stdout
     assert any((out / "xla_cache").iterdir())       # the compiled program, for later starts
     np.testing.assert_array_equal(np.load(tmp_path / "labels.npy"), exported[3].segment(SMALL_FRAMES[0]))
+
+
+def test_weights_are_arguments_stored_once(exported):
+    out, variables, meta, seg = exported
+    names, arrays, _ = ex.weights_of(variables)
+    assert meta["weights"]["arrays"] == len(arrays) == len(names) and names[0].startswith(("batch_stats/", "params/"))
+    with np.load(out / "weights.npz") as z:
+        for key, a in zip(meta["weights"]["keys"], arrays):
+            np.testing.assert_array_equal(z[key], a)
+    for b in meta["buckets"]:        # the programs hold no weights: much smaller than the weights
+        assert b["bytes"] < meta["weights"]["bytes"]
+
+
+def test_saved_executables_load_in_the_background_and_equal_the_program(exported, tmp_path):
+    out, seg = exported[0], exported[3]
+    copy = tmp_path / "exp"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("xla_cache", "aot"))
+    # as the export's --precompile: a fresh process with the folder's own (empty) cache
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    code = "import sys; from sfpnet_jax.deploy import Segmenter; Segmenter.load(sys.argv[1]).warmup(save=True)"
+    r = subprocess.run([sys.executable, "-c", code, str(copy)], cwd=REPO, env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    files = sorted((copy / "aot").glob("*.xla"))
+    assert [f.name.split("-")[0] for f in files] == sorted(b.name for b in seg.buckets)
+    loaded = Segmenter.load(copy)
+    frames = [SMALL_FRAMES[0], LARGE_FRAMES[0]]
+    for points in frames:
+        prep, bucket, inputs = loaded.prepare(points)
+        got = [np.asarray(x) for x in loaded.run(bucket, inputs)]
+        want = [np.asarray(x) for x in seg.run(bucket, inputs)]
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(got[1], want[1])
+    assert loaded.compiled_from == {b.name: "aot" for b in seg.buckets}
+    # an unreadable executable: a warning naming it, then the program
+    files[0].write_bytes(b"not an executable")
+    fallback = Segmenter.load(copy)
+    with pytest.warns(UserWarning, match=rf"{files[0].name}: compiled executable not loadable"):
+        labels = fallback.segment(SMALL_FRAMES[0])
+    np.testing.assert_array_equal(labels, seg.segment(SMALL_FRAMES[0]))
+    assert fallback.compiled_from[seg.buckets[0].name] == "jit"
 
 
 @pytest.mark.slow
