@@ -12,14 +12,18 @@ spinning frame at 0.2 m; ``paper``: the paper configuration at 0.1 m, bench_trai
 1. this process (Flax): the jitted model (``model.apply``, eval mode) on the frame's own batch;
    the export (``sfpnet_jax.deploy.export.export_model``; buckets from the frames used) and,
    for configs in ``--onnx``, the ONNX export;
-2. a fresh process that imports only the runtime (``sfpnet_jax.deploy``: no Flax): import,
-   ``Segmenter.load`` (deserialize) and the first ``segment`` (= ready time), once with an empty
-   compile cache (``runtime_cold_start``: XLA compiles) and once more in a new process with the
-   cache that the first start filled (``runtime``); there also p50/p95 per frame
+2. the precompile of ``experiments.export`` (every bucket compiled in a fresh process, its
+   executable saved under ``DIR/aot``; ``precompile_s``);
+3. a fresh process that imports only the runtime (``sfpnet_jax.deploy``: no Flax): import,
+   ``Segmenter.load`` (deserialize) and the first ``segment`` (= ready time; its process CPU
+   time and the load average beside it), on a copy of the export without compiled code, once
+   with an empty compile cache (``runtime_cold_start``: XLA compiles) and once from the cache
+   that start filled (``runtime_compile_cache``), then on the precompiled export (``runtime``:
+   the saved executables); there also p50/p95 per frame
    of host preparation (voxelize, tables, padding) and of the exported program; onnxruntime with
    1 and 2 threads; frames/s of ``segment_stream`` vs ``segment`` over ``--stream_frames``
    frames (one run of each, interleaved twice, best of the two);
-3. ``--official DIR`` (the authors' repository, ``DIR/model/backbone.py``): their ``Semantic``
+4. ``--official DIR`` (the authors' repository, ``DIR/model/backbone.py``): their ``Semantic``
    network's eval forward under ``torch.no_grad`` with 1 and 2 threads on the same voxels, if
    torch and spconv import (otherwise the reason is recorded).
 """
@@ -31,6 +35,7 @@ import importlib.util
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -112,6 +117,19 @@ def parent(which: str, args, tmp: pathlib.Path) -> dict:
                            formats=formats, source="random weights", log=lambda *_: None)
     res["export_s"] = time.perf_counter() - t0
     res["buckets"] = [{k: b[k] for k in ("name", "voxels", "points", "platforms", "bytes")} for b in meta["buckets"]]
+    res["weights_bytes"] = int(meta["weights"]["bytes"])
+    # a copy without compiled code, for the cold start and the compile-cache-only start
+    shutil.copytree(out, tmp / f"{which}_nocompiled")
+    # what experiments.export --precompile does: compile every bucket in a fresh runtime
+    # process, filling DIR/xla_cache and writing DIR/aot (the saved executables)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    code = "import sys; from sfpnet_jax.deploy import Segmenter; print(Segmenter.load(sys.argv[1]).warmup(save=True))"
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, env=env)
+    if r.returncode:
+        raise SystemExit(f"precompile failed:\n{r.stderr[-3000:]}")
+    res["precompile_s"] = time.perf_counter() - t0
+    res["aot_files"] = sorted(f.name for f in (out / "aot").glob("*.xla"))
     np.savez(tmp / f"{which}_frames.npz", *[f.points for f in frames])
     return res
 
@@ -125,14 +143,17 @@ def child(export_dir: str, frames_file: str, repeats: int, onnx: bool, full: boo
     t_import = time.perf_counter() - t0
     with np.load(frames_file) as z:
         frames = [z[k] for k in z.files]
-    t0 = time.perf_counter()
+    load_avg = os.getloadavg()[0]
+    c0, t0 = time.process_time(), time.perf_counter()
     seg = Segmenter.load(export_dir)
     t_load = time.perf_counter() - t0
     t0 = time.perf_counter()
     seg.segment(frames[0])
     t_first = time.perf_counter() - t0
     res = {"import_s": t_import, "load_deserialize_s": t_load, "first_frame_s": t_first,
-           "ready_s": t_load + t_first, "ready_with_import_s": t_import + t_load + t_first}
+           "ready_s": t_load + t_first, "ready_with_import_s": t_import + t_load + t_first,
+           "ready_cpu_s": time.process_time() - c0, "load_average_1min": load_avg,
+           "compiled_from": dict(seg.compiled_from)}
     if not full:
         return res
     prep_times = []
@@ -245,7 +266,7 @@ def main(argv=None) -> int:
     import platform
 
     results = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-               "configs": []}
+               "load_average_at_start": os.getloadavg(), "configs": []}
     try:
         results["cpu_model"] = next(line.split(":", 1)[1].strip() for line in
                                     open("/proc/cpuinfo") if line.startswith("model name"))
@@ -258,11 +279,17 @@ def main(argv=None) -> int:
             frames = min(args.stream_frames, 8) if which == "paper" else args.stream_frames
             sub = argparse.Namespace(**{**vars(args), "repeats": reps, "stream_frames": frames})
             res = parent(which, sub, tmp)
-            # first start: compiles and fills DIR/xla_cache; second start: from the cache
-            for key, n in (("runtime_cold_start", -reps), ("runtime", reps)):
-                r = subprocess.run([sys.executable, __file__, "--_child", str(tmp / which),
+            # the copy without compiled code: the first start compiles and fills its
+            # xla_cache, the second starts from that cache; then the precompiled export
+            # (saved executables, aot/) with all measurements
+            nocomp = str(tmp / f"{which}_nocompiled")
+            for key, folder, n in (("runtime_cold_start", nocomp, -reps),
+                                   ("runtime_compile_cache", nocomp, -reps),
+                                   ("runtime", str(tmp / which), reps)):
+                r = subprocess.run([sys.executable, __file__, "--_child", folder,
                                     str(tmp / f"{which}_frames.npz"), str(n)],
-                                   capture_output=True, text=True, cwd=REPO)
+                                   capture_output=True, text=True, cwd=REPO,
+                                   env={k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"})
                 line = next((x for x in r.stdout.splitlines() if x.startswith("RESULT ")), None)
                 if line is None:
                     raise SystemExit(f"runtime child failed:\n{r.stderr[-3000:]}")
@@ -273,6 +300,7 @@ def main(argv=None) -> int:
                 res["official"] = {"skipped": "no --official DIR given"}
             results["configs"].append(res)
             print(json.dumps(res, indent=1), flush=True)
+    results["load_average_at_end"] = os.getloadavg()
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(results, indent=1))
         print(f"wrote {args.json}")
