@@ -1,5 +1,6 @@
-"""Export a trained SFPNet for deployment: one ``jax.export`` program per capacity bucket and a
-``meta.json``, loaded by ``sfpnet_jax.deploy.Segmenter`` without the model code.
+"""Export a trained SFPNet for deployment: one ``jax.export`` program per capacity bucket, the
+weights they take (``weights.npz``) and a ``meta.json``, loaded by ``sfpnet_jax.deploy.Segmenter``
+without the model code; ``--precompile`` (default) adds this machine's compiled executables.
 
     python -m experiments.export --workdir=W | --checkpoint=DIR | --official=FILE.pth
            [--dataset=NAME --data_root=DIR] --out=DIR [--format=jax[,onnx]] [--capacities=N1,N2]
@@ -32,8 +33,10 @@ def define_flags(fv: flags.FlagValues) -> None:
                         "config's training split)", flag_values=fv)
     flags.DEFINE_integer("scan_frames", 64, "frames scanned (0: all)", flag_values=fv)
     flags.DEFINE_list("platforms", ["cpu", "cuda"], "platforms to lower for", flag_values=fv)
-    flags.DEFINE_boolean("precompile", True, "compile every bucket for this machine into "
-                         "OUT/xla_cache (later Segmenter starts skip the compile)", flag_values=fv)
+    flags.DEFINE_boolean("precompile", True, "compile every bucket for this machine: the "
+                         "executables saved under OUT/aot (a later Segmenter start on the same "
+                         "kind of machine loads them: no compile, no lowering) and JAX's compile "
+                         "cache OUT/xla_cache", flag_values=fv)
     flags.DEFINE_string("conv_impl", None, "conv lowering for every platform (default: scan on "
                         "CPU, flat on CUDA)", flag_values=fv)
 

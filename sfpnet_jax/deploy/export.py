@@ -296,9 +296,10 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     ``scanned``: host tables of frames that size the buckets (:func:`host.make_buckets`);
     ``capacities``: level-0 capacities (default: :func:`host.default_capacities` of the scan);
     ``formats``: ``jax`` always, ``onnx`` adds ``bucket_<i>.onnx`` (:func:`export_onnx`);
-    ``precompile``: compile every bucket for this machine in a fresh runtime process, filling
-    ``out/xla_cache`` (JAX's persistent compilation cache, which ``Segmenter.load`` uses: a
-    later start on the same kind of machine and JAX version skips the compile).
+    ``precompile``: compile every bucket for this machine in a fresh runtime process
+    (``Segmenter.warmup(save=True)``), saving the executables under ``out/aot`` (a later start
+    on the same kind of machine and JAX version loads them: no compile, no lowering) and filling
+    ``out/xla_cache`` (JAX's persistent compilation cache, the fallback).
     Returns the meta dict written."""
     if len(class_names) != cfg.classes:
         raise UserInputError(f"{len(class_names)} class names for a model with {cfg.classes} classes")
@@ -370,7 +371,9 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                            env=env)
         if r.returncode:
             raise RuntimeError(f"precompiling {out} failed:\n{r.stderr[-3000:]}")
-        log(f"compiled {len(buckets)} bucket(s) into {out / 'xla_cache'} in "
-            f"{float(r.stdout.split()[-1]):.1f} s")
+        saved = sorted((out / AOT_DIR).glob("*.xla"))
+        log(f"compiled {len(buckets)} bucket(s) in {float(r.stdout.split()[-1]):.1f} s: "
+            f"{len(saved)} executable(s) saved under {out / AOT_DIR}, cache {out / 'xla_cache'}"
+            + (f"\n{r.stderr.strip()[-1000:]}" if len(saved) < len(buckets) else ""))
     return meta
 
