@@ -221,6 +221,30 @@ def official_eval(official_dir: str, which: str, repeats: int) -> dict:
 
     from sfpnet_jax.sparse.voxelize import voxelize
 
+    orig_pe = backbone.Cosine_aug.forward
+
+    def cpu_pe(self, xyz):
+        # theirs moves a tensor to xyz.get_device(), which is -1 for a CPU tensor (as bench_train)
+        if xyz.get_device() < 0:
+            xyz = xyz.view_as(xyz)
+            xyz.get_device = lambda: "cpu"
+        return orig_pe(self, xyz)
+
+    backbone.Cosine_aug.forward = cpu_pe
+    # spconv's CPU path asserts "cpu don't support act and bias" in its inference branch (bias
+    # fused into the kernel): on CPU its convolutions take the training branch (bias added
+    # after; a strided conv's index generation also builds its backward pairs), still under
+    # torch.no_grad with the network in eval mode (BatchNorm running statistics)
+    from spconv.pytorch.conv import SparseConvolution
+
+    def cpu_conv_forward(self, input, add_input=None):
+        training = self.training or not input.features.is_cuda
+        return self._conv_forward(training, input, self.weight, self.bias, add_input, name=self.name,
+                                  sparse_unique_name=self._sparse_unique_name, act_type=self.act_type,
+                                  act_alpha=self.act_alpha, act_beta=self.act_beta)
+
+    SparseConvolution.forward = cpu_conv_forward
+
     config, info, mc, frames = model_and_frames(which, 1)
     v = voxelize(frames[0].points, float(config.voxel_size), mode="mean",
                  point_range=tuple(config.point_range) or None)
