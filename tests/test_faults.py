@@ -404,6 +404,41 @@ def test_shapes_agreed_once_per_window(bad_root):
         [shape_signature(b) for b in out[:3]]
 
 
+def test_resumed_stabilizer_pads_as_the_uninterrupted_run(bad_root):
+    """The padded shapes saved with a checkpoint make a resumed run pad each batch exactly as
+    the uninterrupted run did, with and without per-window agreement (the read-ahead window is
+    sized from step 0, so a run resumed inside or after it must not size a new one)."""
+    import itertools
+    import json
+
+    from sfpnet_jax.sparse.capacity import ShapeStabilizer, shape_signature
+
+    root, _ = bad_root
+    config = tiny_config(str(root), batch_size=1)
+    ds = common.make_dataset(config, "train")
+    mcfg = common.model_config(config)
+    raw = list(itertools.islice(pipeline.train_batches(ds, config, mcfg, 1, 0), 8))
+    # batch 5 is the largest: a run resumed at 4 that sized a window of its own would grow early
+    big = max(range(8), key=lambda i: np.asarray(raw[i].levels[0].valid).sum())
+    raw[5], raw[big] = raw[big], raw[5]
+    for agree in (None, lambda t: t):
+        full = ShapeStabilizer(255, agree=agree, agree_every=2)
+        want = [shape_signature(b) for b in full.stabilized(iter(raw), warmup=3)]
+        assert want[4] != want[5]           # the shapes grow at batch 5 (the largest)
+        for stop in (2, 4, 6):
+            first = ShapeStabilizer(255, agree=agree, agree_every=2)
+            got = [shape_signature(b) for b in itertools.islice(first.stabilized(iter(raw), warmup=3), stop)]
+            saved = json.loads(json.dumps(first.state_dict()))      # as the checkpoint's meta holds it
+            second = ShapeStabilizer(255, agree=agree, agree_every=2)
+            second.load_state_dict(saved)
+            got += [shape_signature(b) for b in second.stabilized(iter(raw[stop:]), warmup=3, position=stop)]
+            assert got == want, (agree, stop)
+    other = ShapeStabilizer(255)
+    other.load_state_dict(dict(saved, structure="PyTreeDef(None)"))
+    with pytest.raises(ValueError, match="another batch structure"):
+        list(other.stabilized(iter(raw[:1])))
+
+
 @pytest.mark.slow          # a whole (tiny) training run with validation
 def test_train_command_skips_and_reports_bad_frames(bad_root, tmp_path, capsys):
     from experiments import train

@@ -25,7 +25,9 @@ import sys
 from typing import Any, Iterator, NamedTuple, Sequence
 
 import grain
+import jax
 import numpy as np
+from grain.multiprocessing import SharedMemoryArray
 
 from sfpnet_jax.data import BadFrame, Frame, SkipLog
 from sfpnet_jax.errors import ConfigError
@@ -258,13 +260,33 @@ def _prefetch(ds, workers: int, config, read_ahead: int | None = None):
     return it
 
 
+def _own_array(x: Any) -> Any:
+    """A worker's array in shared memory -> a private copy, its segment unlinked at once.
+
+    grain hands each element over in shared memory and unlinks a segment when its array is
+    garbage collected, on a background thread; segments whose arrays are still alive (a batch
+    held at exit) or whose unlink is still queued when the process ends are what Python's
+    resource tracker reports as "leaked shared_memory objects". A batch is a few MB, so one
+    copy costs far less than its preparation, and nothing is left to clean up at exit."""
+    if not isinstance(x, SharedMemoryArray):
+        return x
+    own = np.array(x)
+    shm = x.shm
+    x._unlink_on_del = False         # grain's flag: this process unlinks the segment below
+    del x
+    shm.unlink()
+    return own
+
+
 def _iterate(ds) -> Iterator:
-    """The elements of a grain dataset; when the consumer stops early (``close()`` of the
-    generator, an exception, Ctrl-C), the iterator is closed, which stops its worker
-    processes and unlinks the shared memory of the batches still in flight."""
+    """The elements of a grain dataset, in private memory (:func:`_own_array`); when the
+    consumer stops early (``close()`` of the generator, an exception, Ctrl-C), the iterator is
+    closed, which stops its worker processes and unlinks the shared memory of the batches
+    still in flight."""
     it = iter(ds)
     try:
-        yield from it
+        for element in it:
+            yield jax.tree_util.tree_map(_own_array, element)
     finally:
         close = getattr(it, "close", None)
         if close is not None:

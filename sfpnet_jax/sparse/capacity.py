@@ -229,36 +229,83 @@ class ShapeStabilizer:
         self.agree = agree
         self.agree_every = agree_every
         self.agreements = 0               # calls of ``agree`` so far
+        self._restored: dict | None = None  # saved shapes, applied at the next observed batch
+
+    def state_dict(self) -> dict | None:
+        """The template's shapes as JSON-able data (saved with a checkpoint, so that a resumed
+        run pads exactly as the interrupted one did: see :meth:`load_state_dict`)."""
+        if self.template is None:
+            return self._restored
+        leaves, treedef = jax.tree_util.tree_flatten(self.template)
+        return {"structure": str(treedef), "shapes": [list(np.shape(x)) for x in leaves]}
+
+    def load_state_dict(self, saved: dict | None) -> None:
+        """Continue from :meth:`state_dict`'s shapes. The template is rebuilt at the next
+        observed batch (the shapes only fit batches of the same structure)."""
+        self._restored = dict(saved) if saved else None
+
+    @property
+    def restored(self) -> bool:
+        """Whether a saved template is (or is about to be) in use."""
+        return self._restored is not None
 
     def observe(self, batch: SparseBatch) -> None:
         """Grow the template to cover ``batch``."""
+        if self._restored is not None:
+            self._apply_restored(batch)
         if self.template is None or jax.tree_util.tree_structure(batch) != jax.tree_util.tree_structure(self.template):
             self.template = _max_template([batch])
         else:
             self.template = _max_template([self.template, batch])
+
+    def _apply_restored(self, batch: SparseBatch) -> None:
+        saved, self._restored = self._restored, None
+        leaves, treedef = jax.tree_util.tree_flatten(batch)
+        shapes = [tuple(s) for s in saved.get("shapes", ())]
+        if saved.get("structure") != str(treedef) or len(shapes) != len(leaves) or any(
+                len(s) != np.ndim(x) for s, x in zip(shapes, leaves)):
+            raise ValueError("ShapeStabilizer: the saved padded shapes are of another batch structure "
+                             "(another model or config?)")
+        self.template = jax.tree_util.tree_unflatten(
+            treedef, [np.zeros(s, np.asarray(x).dtype) for s, x in zip(shapes, leaves)])
 
     def _agree(self) -> None:
         if self.agree is not None:
             self.template = self.agree(self.template)
             self.agreements += 1
 
-    def stabilized(self, batches: Iterable, warmup: int = 0, limit: int | None = None) -> Iterator:
+    def stabilized(self, batches: Iterable, warmup: int = 0, limit: int | None = None,
+                   position: int = 0) -> Iterator:
         """Yield ``batches`` re-padded; the first ``warmup`` are read ahead to size the
         template, so that the common case compiles once. With ``agree``, batches are read in
         windows (the first ``warmup`` long, then ``agree_every``, default ``max(warmup, 1)``)
         and the template is agreed once per window; ``limit``: the number of batches that will
         be used (a window never reads past it, so batches nobody takes cannot grow the shapes
-        and cost a compilation)."""
+        and cost a compilation).
+
+        ``position``: the run's index of the first batch (its start step). Windows are aligned
+        to positions counted from 0, and a resumed run that restored the template of the
+        interrupted one (:meth:`load_state_dict`) reads nothing ahead outside that alignment:
+        the saved template already covers the window it was sized on, so the resumed run pads
+        every batch exactly as the uninterrupted run would have."""
         it = iter(batches)
+        position = int(position)
         if self.agree is None:
-            head = list(itertools.islice(it, warmup))
+            ahead = 0 if self.restored else int(warmup)   # restored: it covers the read-ahead
+            head = list(itertools.islice(it, ahead))
             for b in head:
                 self.observe(b[0] if isinstance(b, tuple) else b)
             for item in itertools.chain(head, it):
                 yield self._stabilize_item(item, agree=False)
             return
         every = max(1, int(self.agree_every or warmup or 1))
-        size = warmup or every
+        first = int(warmup) or every
+        if position < first:
+            size = first - position
+        else:
+            size = every - (position - first) % every
+        if position and not self.restored:
+            size = first                  # no saved template: a fresh window from here
         left = math.inf if limit is None else int(limit)
         while left > 0:
             window = list(itertools.islice(it, int(min(size, left))))

@@ -217,6 +217,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     ckpt = (CheckpointManager(str(workdir), max_to_keep=int(config.keep_checkpoints),
                               best_metric=None if stacked else "miou") if checkpoint else None)
     resumed = ckpt.latest_step() if ckpt else None
+    resumed_meta: dict = {}
     if resumed is not None:
         if stacked:
             held = ckpt.restore_meta(resumed).get("entries", names)
@@ -228,6 +229,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
         # state's sharding on the mesh (replicated, or a stack's entries split over devices)
         target = NamedSharding(mesh, entry_spec(mesh, stacked))
         state, meta = ckpt.restore(target_like=abstract_like(state, target))
+        resumed_meta = dict(meta)
         resumed = int(meta.get("step", np.max(np.asarray(fetch(state.step)))))
         skipped = np.asarray(meta.get("skipped", skipped), np.int64)
         if not quiet:
@@ -249,8 +251,15 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
                         skips=skips)
     end = num_steps if stop_after is None else min(num_steps, start + stop_after)
     # across processes the padded shapes are agreed once per read-ahead window, not per step
-    batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), spe),
-                                   limit=end - start if stabilize.agree is not None else None)
+    # The padded shapes: sized on the first ``shape_warmup_batches`` batches of the run (which
+    # may span epochs), then grown when a batch needs it; saved with every checkpoint, so that a
+    # resumed run pads (and so computes) exactly as the uninterrupted one. Across processes they
+    # are agreed once per read-ahead window, not per step.
+    if resumed_meta.get("padded_shapes"):
+        stabilize.load_state_dict(resumed_meta["padded_shapes"])
+    batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), num_steps - start),
+                                   limit=num_steps - start if stabilize.agree is not None else None,
+                                   position=start)
     writer = (MetricWriter(str(workdir), resume_step=start, tensorboard=not stacked) if main
               else _NoWriter())
     log_every = int(config.log_every_steps)
@@ -324,7 +333,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
                         print(f"\nstep {step}: val mIoU {100 * scores['miou']:.1f}  mAcc "
                               f"{100 * scores['macc']:.1f}  OA {100 * scores['oa']:.1f}", flush=True)
             if save_now:
-                meta = {"epoch": step // spe, "step": step}
+                meta = {"epoch": step // spe, "step": step, "padded_shapes": stabilize.state_dict()}
                 if stacked:
                     meta.update(entries=names, skipped=skipped.tolist())
                 # every process, with the global (replicated) arrays: orbax writes one copy
