@@ -357,14 +357,14 @@ def main(argv=None) -> int:
         print(f"input pipeline (default config): {out['pipeline']['pipeline_frames_per_s']:.2f} frames/s "
               f"with {out['pipeline']['workers']} workers")
     if args.default_run:
-        from harness.default_run import default_run
+        from harness.default_run import TARGET_MIOU, TARGET_S, default_run
 
         dr = out["default_run"] = default_run(args.default_run_workdir, args.default_run_plot)
         if dr.get("per_class_iou"):
             print("\n".join(f"  {n:14s} {100 * (v or 0):5.1f}" for n, v in dr["per_class_iou"].items()))
         print(f"default run: {dr['default_run_wall_s']:.0f} s, val mIoU {dr.get('default_run_val_miou')}, "
-              f"every class > 0: {dr.get('every_class_nonzero')}; target (<= 900 s, mIoU >= 0.5, every "
-              f"class > 0): {dr['meets_target']}")
+              f"every class > 0: {dr.get('every_class_nonzero')}; target (<= {TARGET_S} s, mIoU >= "
+              f"{100 * TARGET_MIOU:.0f}, every class > 0): {dr['meets_target']}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
     return 0

@@ -78,9 +78,11 @@ def test_resume_continues_exactly(cache, full_run, tmp_path):
 def test_damaged_newest_checkpoint_resumes_from_the_older(cache, full_run, tmp_path, capfd):
     import os
 
+    import shutil
+
     cfg = tiny_config(cache)
     part = tmp_path / "damaged"
-    loop.train_and_evaluate(cfg, part, quiet=True)                     # checkpoints at steps 2 and 4
+    shutil.copytree(full_run, part)                                    # checkpoints at steps 2 and 4
     step4 = part / "checkpoints" / "4"
     files = [pathlib.Path(r) / f for r, _, fs in os.walk(step4 / "state") for f in fs]
     big = max(files, key=lambda f: f.stat().st_size)

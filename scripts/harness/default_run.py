@@ -16,6 +16,12 @@ import time
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
+# The default run's targets: the whole run (generation, compilation, training, validation) in
+# 8 minutes on a 2-core CPU, val mIoU >= 70 with every class above 0.
+TARGET_S = 480
+TARGET_MIOU = 0.70
+
+
 def default_run(workdir: str | None = None, plot: str | None = None) -> dict:
     """``python -m experiments.train`` as a newcomer runs it: fresh data and XLA caches (data
     generation and every compilation count), then the per-class IoU of its final checkpoint
@@ -47,8 +53,9 @@ def default_run(workdir: str | None = None, plot: str | None = None) -> dict:
     out = {"default_run_wall_s": wall, "default_run_val_miou": miou, "per_class_iou": per_class,
            "every_class_nonzero": bool(ious) and all((v or 0) > 0 for v in ious),
            "val_curve": val, "loss_curve": loss, "returncode": res.returncode,
-           "target_s": 900, "target_miou": 0.5}
-    out["meets_target"] = bool(wall <= 900 and miou is not None and miou >= 0.5 and out["every_class_nonzero"])
+           "target_s": TARGET_S, "target_miou": TARGET_MIOU, "stdout_tail": res.stdout[-4000:]}
+    out["meets_target"] = bool(wall <= TARGET_S and miou is not None and miou >= TARGET_MIOU
+                               and out["every_class_nonzero"])
     if plot:
         from plot_default_run import plot_default_run
 
