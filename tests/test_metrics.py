@@ -12,9 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sfpnet_jax.train.jsonsafe import jsonable
 from sfpnet_jax.train.log_utils import (
-    MetricWriter,
     ProgressBar,
+    create_default_writer,
     format_eta,
     format_progress_line,
     read_jsonl,
@@ -149,13 +150,13 @@ def test_format_table_and_json(tmp_path) -> None:
 
 
 # ----------------------------------------------------------------------------
-# log_utils (MetricWriter / ProgressBar / summary)
+# log_utils (metric writers / ProgressBar / summary), jsonsafe
 # ----------------------------------------------------------------------------
 
 
 def test_metric_writer_jsonl_and_tensorboard(tmp_path) -> None:
     logdir = tmp_path / "logs"
-    with MetricWriter(logdir) as w:
+    with create_default_writer(logdir) as w:
         w.write_scalars(1, {"loss": 2.5, "lr": np.float32(8e-4)})
         w.write_scalars(2, {"loss": jnp.float32(1.5), "miou": float("nan")})
     recs = read_jsonl(logdir / "metrics.jsonl")
@@ -169,16 +170,49 @@ def test_metric_writer_jsonl_and_tensorboard(tmp_path) -> None:
     # Resume from step 1: records after step 1 are dropped, new ones appended.
     with open(logdir / "metrics.jsonl", "a") as f:
         f.write('{"step": 3, "loss"')  # torn line from a crash
-    with MetricWriter(logdir, tensorboard=False, resume_step=1) as w:
+    with create_default_writer(logdir, tensorboard=False, resume_step=1) as w:
         w.write_scalars(2, {"loss": 1.0})
     recs = read_jsonl(logdir / "metrics.jsonl")
     assert [(r["step"], r["loss"]) for r in recs] == [(1, 2.5), (2, 1.0)]
 
 
-def test_metric_writer_rejects_non_scalars(tmp_path) -> None:
-    with MetricWriter(tmp_path, tensorboard=False) as w:
-        with pytest.raises(ValueError):
+def test_metric_writer_rejects_non_scalars_and_reserved_names(tmp_path) -> None:
+    with create_default_writer(tmp_path, tensorboard=False) as w:
+        with pytest.raises(ValueError, match="not a scalar"):
             w.write_scalars(0, {"x": np.ones(3)})
+        with pytest.raises(ValueError, match="reserved"):
+            w.write_scalars(0, {"time": 1.0})
+
+
+def test_metric_writer_appends_after_a_torn_line_without_resume_step(tmp_path) -> None:
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1, "loss": 2.0}\n{"step": 2, "lo')
+    with create_default_writer(tmp_path, tensorboard=False) as w:
+        w.write_scalars(3, {"loss": 1.0})
+    assert [(r["step"], r["loss"]) for r in read_jsonl(tmp_path / "metrics.jsonl")] == [(1, 2.0), (3, 1.0)]
+
+
+def test_just_logging_writer_logs_and_writes_no_file(tmp_path, caplog) -> None:
+    """Processes other than 0: the records go to the log, nothing to the workdir."""
+    logdir = tmp_path / "w"
+    with caplog.at_level("INFO", logger="sfpnet_jax.train.log_utils"):
+        with create_default_writer(logdir, just_logging=True) as w:
+            w.write_scalars(7, {"train/loss": np.float32(0.25)})
+    assert not logdir.exists()
+    assert "[7] train/loss=0.25" in caplog.text
+
+
+def test_jsonable_strict_json() -> None:
+    import ml_collections
+
+    cfg = ml_collections.ConfigDict({"a": (1, 2), "b": {"c": np.float32(0.5)}})
+    x = {"cfg": cfg, 3: np.arange(3), "nan": float("nan"), "inf": np.float64(np.inf),
+         "j": jnp.float32(1.5), "jarr": jnp.array([[1.0, jnp.nan]]), "flag": np.bool_(True),
+         "i": np.int64(7), "s": "x", "none": None, "t": True}
+    out = jsonable(x)
+    assert out == {"cfg": {"a": [1, 2], "b": {"c": 0.5}}, "3": [0, 1, 2], "nan": None, "inf": None,
+                   "j": 1.5, "jarr": [[1.0, None]], "flag": True, "i": 7, "s": "x", "none": None, "t": True}
+    assert type(out["i"]) is int and type(out["flag"]) is bool and type(out["3"][0]) is int
+    json.dumps(out, allow_nan=False)
 
 
 def test_format_eta() -> None:

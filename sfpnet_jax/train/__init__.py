@@ -2,9 +2,11 @@
 checkpointing and logging."""
 
 from sfpnet_jax.train.checkpoint import CheckpointManager, load_pytree, save_pytree
+from sfpnet_jax.train.jsonsafe import jsonable
 from sfpnet_jax.train.log_utils import (
     MetricWriter,
     ProgressBar,
+    create_default_writer,
     format_eta,
     format_progress_line,
     read_jsonl,
@@ -31,11 +33,13 @@ __all__ = [
     "ProgressBar",
     "confusion_matrix",
     "confusion_matrix_np",
+    "create_default_writer",
     "decay_mask",
     "default_optimizer_config",
     "format_eta",
     "format_progress_line",
     "format_table",
+    "jsonable",
     "load_pytree",
     "make_optimizer",
     "make_schedule",

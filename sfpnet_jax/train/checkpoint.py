@@ -60,6 +60,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from sfpnet_jax.train.jsonsafe import jsonable
+
 __all__ = ["CheckpointManager", "TransientReadError", "abstract_like", "save_pytree", "load_pytree",
            "transient_os_error"]
 
@@ -81,15 +83,9 @@ def _metric_value(metrics: Mapping[str, Any] | None, *, name: str, mode: str) ->
 
 
 def _clean_metrics(metrics: Mapping[str, Any]) -> dict[str, float | None]:
-    """Scalar metrics as JSON floats (NaN / inf -> None)."""
-    out: dict[str, float | None] = {}
-    for k, v in metrics.items():
-        arr = np.asarray(v)
-        if arr.size != 1:
-            continue  # only scalars are tracked with the checkpoint
-        f = float(arr.reshape(()))
-        out[str(k)] = f if math.isfinite(f) else None
-    return out
+    """The scalar metrics (only those are tracked with the checkpoint) as JSON floats
+    (NaN / inf -> None)."""
+    return jsonable({k: np.asarray(v, np.float64).reshape(()) for k, v in metrics.items() if np.size(v) == 1})
 
 
 def _replicated() -> jax.sharding.Sharding:
@@ -269,7 +265,7 @@ class CheckpointManager:
         """
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(state),
-            meta=ocp.args.JsonSave(dict(meta or {})),
+            meta=ocp.args.JsonSave(jsonable(dict(meta or {}))),
         )
         clean = {} if metrics is None else _clean_metrics(metrics)
         return bool(self._mngr.save(int(step), args=args, metrics=clean, force=force))

@@ -10,14 +10,12 @@ from __future__ import annotations
 
 import json
 import pathlib
-from typing import Any
-
 import ml_collections
-import numpy as np
 
 from sfpnet_jax.data import DatasetInfo, get_dataset, get_info
 from sfpnet_jax.data.pipeline import steps_per_epoch
 from sfpnet_jax.model.config import SFPNetConfig
+from sfpnet_jax.train.jsonsafe import jsonable  # re-exported: the experiments' JSON outputs use it
 
 __all__ = ["CONFIG_FILE", "dataset_kwargs", "dataset_info", "make_dataset", "model_config", "total_steps",
            "optimizer_config", "make_optimizer_for", "jsonable", "config_to_json", "save_config"]
@@ -72,22 +70,6 @@ def make_optimizer_for(config, num_steps: int):
     from sfpnet_jax.train.optim import make_optimizer
 
     return make_optimizer(optimizer_config(config, num_steps))
-
-
-def jsonable(x: Any) -> Any:
-    """``x`` with NaN/inf floats as None, NumPy scalars/arrays as Python values and tuples as
-    lists (what ``json.dumps`` writes as strict JSON)."""
-    if isinstance(x, (dict, ml_collections.ConfigDict)):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, (np.integer, np.bool_)):
-        return x.item()
-    return x
 
 
 def config_to_json(config) -> str:

@@ -37,7 +37,7 @@ from sfpnet_jax.sparse.batch import ShapeStabilizer
 from sfpnet_jax.train import config as config_lib
 from sfpnet_jax.train.checkpoint import CheckpointManager, abstract_like
 from sfpnet_jax.train.evaluator import Evaluator
-from sfpnet_jax.train.log_utils import MetricWriter, ProgressBar
+from sfpnet_jax.train.log_utils import ProgressBar, create_default_writer
 from sfpnet_jax.train.losses import frequency_class_weights, label_counts
 from sfpnet_jax.train.parallel import (agree_shapes, entry_spec, fetch, make_mesh, place, process_shard,
                                        shard_batch)
@@ -93,16 +93,6 @@ class TrainResult:
     best: dict = dataclasses.field(default_factory=lambda: {"miou": float("nan")})
     frames_per_s: float = float("nan")
     skipped_frames: list = dataclasses.field(default_factory=list)   # [(path, reason)] skipped as bad
-
-
-class _NoWriter:
-    """The metric writer of processes other than 0."""
-
-    def write_scalars(self, step: int, scalars: dict) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 def _scalars(metrics: dict, names: Sequence[str] | None, prefix: str) -> dict[str, float]:
@@ -251,8 +241,8 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     # across processes the padded shapes are agreed once per read-ahead window, not per step
     batches = stabilize.stabilized(raw, warmup=min(int(config.shape_warmup_batches), spe),
                                    limit=end - start if stabilize.agree is not None else None)
-    writer = (MetricWriter(str(workdir), resume_step=start, tensorboard=not stacked) if main
-              else _NoWriter())
+    # process 0: metrics.jsonl, TensorBoard (one model) and logging; the others only log
+    writer = create_default_writer(workdir, just_logging=not main, tensorboard=not stacked, resume_step=start)
     log_every = int(config.log_every_steps)
     bar = ProgressBar(num_steps, start_step=start, print_every=log_every,
                       stream=io.StringIO() if quiet else None)

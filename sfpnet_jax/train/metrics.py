@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sfpnet_jax.train.jsonsafe import jsonable
+
 __all__ = [
     "confusion_matrix",
     "confusion_matrix_np",
@@ -176,12 +178,6 @@ def format_table(
     return "\n".join(lines)
 
 
-def _json_float(x: Any) -> float | None:
-    """Float for JSON; NaN / inf become ``None``."""
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
 def metrics_to_json(
     metrics: Mapping[str, Any],
     class_names: Sequence[str],
@@ -198,17 +194,13 @@ def metrics_to_json(
     names = [str(n) for n in class_names]
     if len(names) != iou.shape[0]:
         raise ValueError(f"{len(names)} class names for {iou.shape[0]} classes")
-    out: dict[str, Any] = {
-        "miou": _json_float(metrics["miou"]),
-        "macc": _json_float(metrics["macc"]),
-        "oa": _json_float(metrics["oa"]),
-        "iou": {n: _json_float(v) for n, v in zip(names, iou)},
-        "acc": {n: _json_float(v) for n, v in zip(names, acc)},
-    }
+    out: dict[str, Any] = {k: np.float64(metrics[k]) for k in ("miou", "macc", "oa")}
+    out.update(iou=dict(zip(names, iou)), acc=dict(zip(names, acc)))
     if "support" in metrics:
-        out["support"] = {n: int(v) for n, v in zip(names, np.asarray(metrics["support"]))}
+        out["support"] = dict(zip(names, np.asarray(metrics["support"]).astype(np.int64)))
     if "num_points" in metrics:
         out["num_points"] = int(metrics["num_points"])
+    out = jsonable(out)
     if path is not None:
         with open(path, "w", encoding="utf-8") as f:
             json.dump(out, f, indent=2, allow_nan=False)
