@@ -108,7 +108,35 @@ def _pad_rows(x: jax.Array, n: int) -> jax.Array:
     return jnp.concatenate([x, jnp.zeros((n,) + x.shape[1:], x.dtype)], axis=0)
 
 
-_GATHER = dict(mode="promise_in_bounds", unique_indices=True)
+def _varying_axes(x) -> frozenset:
+    """The manual mesh axes ``x`` varies over inside ``shard_map(check_vma=True)`` (empty
+    elsewhere): the abstract value's ``mat.varying`` (JAX 0.10), ``vma`` in older releases."""
+    aval = jax.typeof(x)
+    mat = getattr(aval, "mat", None)
+    return frozenset(mat.varying if mat is not None else getattr(aval, "vma", ()))
+
+
+def vary_like(tree, *refs):
+    """``tree`` typed as varying over every mesh axis that any leaf of ``refs`` varies over.
+
+    A loop carry that starts as constants (``zeros``) but accumulates values computed from
+    device-local inputs must enter the loop with the type the body gives it, or
+    ``shard_map(check_vma=True)`` refuses the loop ("carry input and carry output must have
+    equal types"). The cast only changes the type: no data moves, the values are unchanged.
+    Outside ``shard_map`` nothing varies and ``tree`` is returned as it is."""
+    axes = frozenset().union(*(_varying_axes(r) for r in jax.tree_util.tree_leaves(refs)))
+    if not axes:
+        return tree
+
+    def cast(a):
+        missing = tuple(sorted(axes - _varying_axes(a), key=str))
+        if not missing:
+            return a
+        if hasattr(lax, "pcast"):
+            return lax.pcast(a, missing, to="varying")
+        return lax.pvary(a, missing)               # JAX < 0.8: pcast's predecessor
+
+    return jax.tree_util.tree_map(cast, tree)
 
 # Row gather / scatter-add with 1-D row indices. Out-of-range rows (the padding sentinels
 # ``num_in + p`` / ``num_out + p``) read as zero and their updates are dropped, so neither the
@@ -320,8 +348,8 @@ def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
                             wk, acc, big)
             return acc, buf, big
 
-        acc, _, _ = _for_each_offset(groups, init, body, lambda k, wk, c: c, (acc0, buf0, big0),
-                                     chunk_body, m)
+        carry = vary_like((acc0, buf0, big0), x, w, in_rows, out_rows, kernel)
+        acc, _, _ = _for_each_offset(groups, init, body, lambda k, wk, c: c, carry, chunk_body, m)
     else:
         order, k_s = groups["order"], groups["kernel"]
 
@@ -329,7 +357,8 @@ def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
             j = order[t]
             return step(in_s[j], out_ext[j], w[k_s[j]], *carry)
 
-        acc, _ = lax.fori_loop(0, groups["num_real"], flat_body, (acc0, buf0))
+        carry = vary_like((acc0, buf0), x, w, in_rows, out_rows, kernel)
+        acc, _ = lax.fori_loop(0, groups["num_real"], flat_body, carry)
     return acc
 
 
@@ -348,6 +377,7 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
     in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, num_in, sub, w.shape[0])
     in_ext = _spare_slot(in_s, num_in)
     dw0 = jnp.zeros(w.shape, w.dtype)
+    refs = (x, w, in_rows, out_rows, kernel, g)
 
     def buffers(rows):
         return jnp.zeros((rows + 1, x.shape[1]), x.dtype), jnp.zeros((rows + 1, w.shape[-1]), x.dtype)
@@ -370,7 +400,7 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
         def init(k, carry):
             dx, dw, bufs = carry
             wkt = _materialize(lax.dynamic_index_in_dim(w, k, 0, keepdims=False).T)   # [D, C]
-            return wkt, (jnp.zeros(w.shape[1:], w.dtype), dx, bufs, dw)
+            return wkt, (vary_like(jnp.zeros(w.shape[1:], w.dtype), refs), dx, bufs, dw)
 
         def inner(j, wkt, carry):
             dwk, dx, (bx, bg, bxc, bgc), dw = carry
@@ -387,8 +417,8 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
             dwk, dx, bufs, dw = carry
             return dx, lax.dynamic_update_index_in_dim(dw, dwk, k, 0), bufs
 
-        dx, dw, _ = _for_each_offset(groups, init, inner, finish,
-                                     (dx0, dw0, buffers(sub) + buffers(rows)), chunk_body, m)
+        carry = vary_like((dx0, dw0, buffers(sub) + buffers(rows)), refs)
+        dx, dw, _ = _for_each_offset(groups, init, inner, finish, carry, chunk_body, m)
     else:
         order, k_s = groups["order"], groups["kernel"]
 
@@ -399,7 +429,8 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
             dwk, dx, bx, bg = step(in_ext[j], out_s[j], w[k].T, dw[k], dx, bx, bg)
             return dw.at[k].set(dwk), dx, bx, bg
 
-        dw, dx, _, _ = lax.fori_loop(0, groups["num_real"], flat_body, (dw0, dx0) + buffers(sub))
+        carry = vary_like((dw0, dx0) + buffers(sub), refs)
+        dw, dx, _, _ = lax.fori_loop(0, groups["num_real"], flat_body, carry)
     return dx, dw
 
 
@@ -551,6 +582,7 @@ def _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped
                            preferred_element_type=dt).reshape(m * tile, -1)
         return _scatter_add_any(acc, orr.reshape(-1), y), None
 
+    acc0 = vary_like(acc0, x, w, in_rows, out_rows, kernel)
     acc, _ = lax.scan(body, acc0, jnp.arange(chunks.num_chunks, dtype=jnp.int32))
     return acc
 
@@ -582,7 +614,8 @@ def _chunked_backward(x, w, in_rows, out_rows, kernel, g, dx0, dw0, chunk_bytes,
         dx = _scatter_add_any(dx, rows_in, dxg.astype(dx.dtype))
         return (dx, dw), None
 
-    (dx, dw), _ = lax.scan(body, (dx0, dw0), jnp.arange(chunks.num_chunks, dtype=jnp.int32))
+    carry = vary_like((dx0, dw0), x, w, in_rows, out_rows, kernel, g)
+    (dx, dw), _ = lax.scan(body, carry, jnp.arange(chunks.num_chunks, dtype=jnp.int32))
     return dx, dw
 
 
@@ -645,6 +678,8 @@ def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: in
     chunk_bytes = _check_chunk_bytes(chunk_bytes)
     if rulebook.in_rows.shape[0] == 0:
         return jnp.zeros((num_out, weight.shape[-1]), jnp.result_type(x, weight))
+    if kind != "flat":      # custom VJPs: dx and dW must come back typed as x and weight
+        x, weight = vary_like((x, weight), x, weight, rulebook)
     args = (x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel, num_out)
     if kind == "scan":
         return _scan_conv(*args)
@@ -671,6 +706,8 @@ def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, spec: KernelS
     chunk_bytes = _check_chunk_bytes(chunk_bytes)
     fused = (weight.shape[0] > 1 and rulebook.in_rows.shape[0] > 0 and x.ndim == 2
              and weight.ndim == 3 and weight.shape[1] == x.shape[1])
+    if fused and kind != "flat":   # custom VJPs: dx and dW must come back typed as x and weight
+        x, weight = vary_like((x, weight), x, weight, rulebook)
     if fused and kind == "scan":
         out = _scan_subm(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel,
                          int(center))

@@ -34,6 +34,7 @@ from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches
 from sfpnet_jax.sparse.batch import ShapeStabilizer, SparseBatch
+from sfpnet_jax.sparse.ops import vary_like
 from sfpnet_jax.train.metrics import confusion_matrix, format_table, segmentation_metrics
 from sfpnet_jax.train.parallel import AXIS, data_shards, entry_spec, fetch, make_mesh, place, shard_batch
 from sfpnet_jax.train.step import CHECK_VMA
@@ -87,7 +88,7 @@ class Evaluator:
             point_probs = jax.vmap(point_probs, in_axes=(0, None, 0))
         num_points = votes.point_voxel.shape[-1]
         lead = (jax.tree_util.tree_leaves(switches)[0].shape[0],) if self.vmapped else ()
-        init = jnp.zeros(lead + (num_points, self.num_classes), jnp.float32)
+        init = vary_like(jnp.zeros(lead + (num_points, self.num_classes), jnp.float32), votes)
 
         def body(acc, batch):
             return acc + point_probs(variables, batch, switches), None
@@ -109,7 +110,7 @@ class Evaluator:
 
         ent = self._entry_spec
         step = jax.shard_map(device_step, mesh=self.mesh, in_specs=(ent, ent, P(AXIS), ent),
-                             out_specs=ent, check_vma=CHECK_VMA)  # why off: train/step.py
+                             out_specs=ent, check_vma=CHECK_VMA)
         return jax.jit(step, donate_argnums=(0,))
 
     def _build_probs_step(self):
@@ -120,7 +121,7 @@ class Evaluator:
         ent = self._entry_spec
         out = P(AXIS, *ent) if self.vmapped else P(AXIS)
         step = jax.shard_map(device_step, mesh=self.mesh, in_specs=(ent, P(AXIS), ent),
-                             out_specs=out, check_vma=CHECK_VMA)  # why off: train/step.py
+                             out_specs=out, check_vma=CHECK_VMA)
         return jax.jit(step)
 
     # ------------------------------------------------------------------------------------------

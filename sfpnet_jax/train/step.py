@@ -18,6 +18,7 @@ from jax.sharding import PartitionSpec as P
 
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet
+from sfpnet_jax.sparse.ops import vary_like
 from sfpnet_jax.train.losses import focal_loss_terms
 from sfpnet_jax.train.parallel import AXIS, entry_spec
 from sfpnet_jax.train.state import TrainState
@@ -25,16 +26,11 @@ from sfpnet_jax.train.state import TrainState
 __all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_step", "make_train_step"]
 
 
-# shard_map's varying-manual-axes check (``check_vma``) would catch a forgotten ``psum``: an
-# output declared replicated (``P()``) that still varies over the device axis. It cannot be on
-# yet: with it the train and grad steps fail to trace (measured, JAX 0.10.2, 1 and 2 devices;
-# the evaluator's steps run the same forward) at the sparse convolution's chunk loop in ``sfpnet_jax/sparse/ops.py``, whose
-# ``fori_loop`` accumulator starts as an unvarying ``zeros`` and comes back varying over
-# ``data`` ("while_loop body function carry input and carry output must have equal types").
-# That loop needs ``jax.lax.pcast(init, vma_of_its_inputs, to="varying")`` first; then set this
-# True (the steps' own psums are in place for it; on one device the gradients are not
-# psum-ed, see ``make_loss_and_grads``, and would need ``jax.lax.psum`` or a pcast there too).
-CHECK_VMA = False
+# shard_map's varying-manual-axes check: every value is typed by the mesh axes it varies over,
+# so an output declared replicated (``P()``) that still varies over the device axis (a
+# forgotten ``psum``) fails to trace instead of silently returning one device's value. On for
+# every shard_map of the training and evaluation steps (tests/test_vma.py).
+CHECK_VMA = True
 
 
 def create_model(model_cfg: SFPNetConfig) -> SFPNet:
@@ -81,9 +77,13 @@ def make_loss_and_grads(model: SFPNet, loss_cfg: Any, ignore_label: int
             den_all = jnp.maximum(jax.lax.psum(aux[0], AXIS), jnp.finfo(jnp.float32).tiny)
             return num / den_all, aux
 
-        (loss_local, (_, n, logits, new_stats)), grads = jax.value_and_grad(global_loss, has_aux=True)(state.params)
-        # (one device: nothing to sum, and an all-reduce of every gradient would copy them)
-        grads = jax.lax.psum(grads, AXIS) if jax.lax.axis_size(AXIS) > 1 else grads
+        # The parameters enter typed as varying over the device axis (a type cast, no data
+        # moves), so the gradient is this device's term and the devices' terms are summed by
+        # the one psum below. Differentiated as replicated values instead, JAX would insert a
+        # psum per use of each parameter inside the backward pass.
+        params = vary_like(state.params, batch)
+        (loss_local, (_, n, logits, new_stats)), grads = jax.value_and_grad(global_loss, has_aux=True)(params)
+        grads = jax.lax.psum(grads, AXIS)
         loss = jax.lax.psum(loss_local, AXIS)
         return LossAndGrads(loss=loss, grads=grads, logits=logits, batch_stats=new_stats,
                             counted=jax.lax.psum(n, AXIS))
