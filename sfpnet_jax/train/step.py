@@ -29,7 +29,11 @@ __all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_ste
 # shard_map's varying-manual-axes check: every value is typed by the mesh axes it varies over,
 # so an output declared replicated (``P()``) that still varies over the device axis (a
 # forgotten ``psum``) fails to trace instead of silently returning one device's value. On for
-# every shard_map of the training and evaluation steps (tests/test_vma.py).
+# every shard_map of the training and evaluation steps (tests/test_vma.py). Results against
+# the check off (measured, JAX 0.10.2, CPU, tests/test_train.py's tiny config, 2 steps +
+# validation): one device bit-identical; two devices the same loss and validation confusion,
+# the parameters within float rounding (the backward's cross-device sums are placed by the
+# varying-type rules, e.g. for the psum-ed BatchNorm statistics, so float sums are reordered).
 CHECK_VMA = True
 
 
