@@ -88,7 +88,7 @@ class Evaluator:
             point_probs = jax.vmap(point_probs, in_axes=(0, None, 0))
         num_points = votes.point_voxel.shape[-1]
         lead = (jax.tree_util.tree_leaves(switches)[0].shape[0],) if self.vmapped else ()
-        init = vary_like(jnp.zeros(lead + (num_points, self.num_classes), jnp.float32), votes)
+        init = vary_like(jnp.zeros(lead + (num_points, self.num_classes), jnp.float32), variables, votes, switches)
 
         def body(acc, batch):
             return acc + point_probs(variables, batch, switches), None
