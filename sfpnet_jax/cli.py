@@ -37,6 +37,7 @@ import signal
 import sys
 from typing import Any, Callable, Mapping, Sequence, TextIO
 
+from sfpnet_jax import interrupt
 from sfpnet_jax.errors import UserInputError
 
 USAGE_EXIT_CODE = 2
@@ -204,7 +205,10 @@ def app_run(main: Callable[[list[str]], int | None]) -> None:
         # ``finally`` blocks close the data pipeline (its workers ignore both signals and are
         # stopped by it, so no shared memory leaks) and the checkpoint manager (the last
         # complete checkpoint stays; a save in flight never replaces it half-written)
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+        # a KeyboardInterrupt raised inside a GC callback is dropped by Python: the handler
+        # remembers the signal and the loops re-raise it at the next batch (sfpnet_jax.interrupt)
+        signal.signal(signal.SIGTERM, interrupt.handler)
+        signal.signal(signal.SIGINT, interrupt.handler)
         try:
             return run(lambda: main(argv[1:]))
         except KeyboardInterrupt:
@@ -216,10 +220,6 @@ def app_run(main: Callable[[list[str]], int | None]) -> None:
 
 
 INTERRUPTED_EXIT_CODE = 130
-
-
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def parse_overrides(items: Sequence[str], flag: str = "--set") -> dict[str, Any]:

@@ -45,9 +45,6 @@ def _interrupt(cmd: list[str], sig: signal.Signals, whole_group: bool, workdir: 
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="known defect: grain's shared-memory blocks can still be reported as leaked "
-                          "at exit (127 in one run, 0 in another); exit code, message and resume hold",
-                   strict=False)
 def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
     from experiments import common
 
@@ -57,7 +54,6 @@ def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
     for done in (first,):
         assert done.returncode == 130, done.stderr[-3000:]
         assert "Traceback" not in done.stderr, done.stderr[-3000:]
-        assert "leaked" not in done.stderr, done.stderr[-3000:]
         assert "interrupted: stopped cleanly" in done.stderr
     steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
     assert steps, "no checkpoint survived"
@@ -66,6 +62,12 @@ def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
     second = _interrupt(cmd, signal.SIGTERM, False, workdir, cache, after_step=steps[-1] + 2)
     assert f"resumed training from {workdir}/checkpoints/{steps[-1]}" in second.stdout
     assert second.returncode == 130, second.stderr[-3000:]
-    assert "Traceback" not in second.stderr and "leaked" not in second.stderr, second.stderr[-3000:]
+    assert "Traceback" not in second.stderr, second.stderr[-3000:]
     assert not list(workdir.glob("checkpoints/*.damaged"))
     common.load_variables(workdir=str(workdir))
+    # Known defect, reported as an expected failure once everything above holds: closing grain's
+    # multi-process pipeline with batches still in flight leaves their shared-memory segments to
+    # Python's resource tracker (90-150 "leaked shared_memory objects" at exit).
+    leaks = [ln for done in (first, second) for ln in done.stderr.splitlines() if "leaked" in ln]
+    if leaks:
+        pytest.xfail("grain left shared memory to the resource tracker: " + leaks[0].strip())

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 from grain.multiprocessing import SharedMemoryArray
 
+from sfpnet_jax import interrupt
 from sfpnet_jax.data import BadFrame, Frame, SkipLog
 from sfpnet_jax.errors import ConfigError
 from sfpnet_jax.model.config import SFPNetConfig
@@ -285,8 +286,16 @@ def _iterate(ds) -> Iterator:
     still in flight."""
     it = iter(ds)
     try:
-        for element in it:
-            yield jax.tree_util.tree_map(_own_array, element)
+        while True:
+            # a Ctrl-C or SIGTERM while a batch is taken out of shared memory waits for it to be
+            # out (then raises), so that no segment is left half-handled (sfpnet_jax.interrupt)
+            with interrupt.deferred():
+                try:
+                    element = next(it)
+                except StopIteration:
+                    return
+                element = jax.tree_util.tree_map(_own_array, element)
+            yield element
     finally:
         close = getattr(it, "close", None)
         if close is not None:

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding
 
+from sfpnet_jax import interrupt
 from sfpnet_jax.data import BadFrame, SkipLog
 from sfpnet_jax.data.pipeline import steps_per_epoch, train_batches
 from sfpnet_jax.errors import ConfigError
@@ -264,6 +265,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     step = start
     try:
         while step < end:
+            interrupt.check()                 # a Ctrl-C that Python dropped (sfpnet_jax.interrupt)
             t0 = time.perf_counter()
             host_batch = next(batches)
             t1 = time.perf_counter()
