@@ -214,7 +214,12 @@ def app_run(main: Callable[[list[str]], int | None]) -> None:
         except KeyboardInterrupt:
             sys.stderr.write("\ninterrupted: stopped cleanly; rerun the same command to resume from the "
                              "last checkpoint\n")
-            return INTERRUPTED_EXIT_CODE
+            # Every ``finally`` has run (pipeline and checkpoints closed). Leave without the
+            # interpreter's teardown, which can crash (SIGSEGV, seen once in the interrupt test)
+            # while threads that the interrupted work started are still winding down.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(INTERRUPTED_EXIT_CODE)
 
     app.run(interruptible, flags_parser=flags_parser)
 
