@@ -39,7 +39,7 @@ from sfpnet_jax.sparse import ops
 from sfpnet_jax.sparse.batch import Level, SparseBatch
 from sfpnet_jax.sparse.nn import masked_moments
 from sfpnet_jax.sparse.tables import KernelSpec
-from sfpnet_jax.train.step import make_grad_step
+from sfpnet_jax.train.step import CHECK_VMA, make_grad_step
 
 __all__ = ["GROUPS", "dense_matmul_flops", "device_peak_mb", "in_situ_split", "median_time",
            "profile_layers", "profile_optimizer", "profile_table", "step_layers", "tile_utilization",
@@ -305,10 +305,10 @@ def in_situ_split(model, model_cfg: SFPNetConfig, config, info, mesh, step: Call
         b = jax.tree_util.tree_map(lambda x: x[0], batch)
         logits, _ = model.apply({"params": state.params, "batch_stats": state.batch_stats}, b, switches,
                                 train=True, rngs={"dropout": rng}, mutable=["batch_stats"])
-        return logits.sum()
+        return jax.lax.psum(logits.sum(), mesh.axis_names[0])     # one value for P(): summed over devices
 
     fwd = jax.jit(jax.shard_map(forward, mesh=mesh, in_specs=(P(), P(mesh.axis_names[0]), P(), P()),
-                                out_specs=P(), check_vma=False))
+                                out_specs=P(), check_vma=CHECK_VMA))
     grad = make_grad_step(model, config.loss, info.ignore_label, mesh)
 
     def timed(fn):
