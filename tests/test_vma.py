@@ -1,5 +1,6 @@
-"""shard_map's varying-manual-axes check (``check_vma``) is on for the library's steps: a
-forgotten ``psum`` fails to trace, and the sparse convolution's loop carries are typed for it."""
+"""shard_map's varying-manual-axes check (``check_vma``): every library shard_map passes the one
+switch (``train.step.CHECK_VMA``), a forgotten ``psum`` fails to trace under the check, and the
+sparse convolution's loop carries are typed for it."""
 
 import pathlib
 import re
@@ -12,20 +13,15 @@ from jax import lax
 from jax.sharding import PartitionSpec as P
 
 from sfpnet_jax.sparse.ops import vary_like
-from sfpnet_jax.train import step as step_lib
 from sfpnet_jax.train.parallel import AXIS, make_mesh
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "sfpnet_jax"
 
 
 def _sharded(fn, out_specs=P()):
-    """``fn`` under shard_map with the project's settings (mesh of the training loop, its check)."""
+    """``fn`` under shard_map on the training loop's mesh, with the check on."""
     return jax.jit(jax.shard_map(fn, mesh=make_mesh(1), in_specs=(P(AXIS),), out_specs=out_specs,
-                                 check_vma=step_lib.CHECK_VMA))
-
-
-def test_check_is_on():
-    assert step_lib.CHECK_VMA is True
+                                 check_vma=True))
 
 
 def test_every_library_shard_map_uses_the_check():
