@@ -43,6 +43,10 @@ def tiny_config():
     # ~0 moves by +-lr on float round-off alone (vmapped and plain reductions differ in order).
     # A larger eps keeps the update a smooth function of the gradient, so states compare tightly.
     c.optimizer.eps = 1e-4
+    # the recipe this comparison's tolerances were set with (the default run's own recipe may
+    # change: a larger lr or class weights scale the round-off that a few steps amplify)
+    c.optimizer.lr = 2e-3
+    c.loss.class_weight_power = 0.5
     return c
 
 
