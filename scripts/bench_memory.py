@@ -227,6 +227,9 @@ def _run(compiled, args, steps: int) -> dict:
         jax.block_until_ready(m)
         if i:
             times.append(time.perf_counter() - t0)
+        else:   # the first step's peak apart: its state was host memory, not donatable
+            res["rss_first_step_hwm_bytes"] = _vm("VmHWM")
+            _reset_hwm()
     res["step_s_median"] = float(np.median(times)) if times else None
     res["step_s_all"] = times
     res["loss"] = float(np.asarray(m["loss"]))

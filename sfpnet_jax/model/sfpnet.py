@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.sparse import ops
+from sfpnet_jax.sparse import lean_grad, ops
 from sfpnet_jax.sparse.batch import Level, SparseBatch, check_kernels, placeholder_batch
 from sfpnet_jax.sparse.nn import (BatchNorm, DownConv3d, LayerNorm, SubMConv3d, UpConv3d,
                                   torch_bias_init, torch_default_init)
@@ -87,7 +87,8 @@ def drop_path(x: Array, rate: float, rng: Array | None, deterministic: bool) -> 
         return x
     keep = 1.0 - rate
     mask = jax.random.bernoulli(rng, keep, (x.shape[0], 1))
-    return jnp.where(mask, x / keep, 0.0).astype(x.dtype)
+    # A product with the [N, 1] mask (not a select), so the backward keeps [N, 1], not [N, C].
+    return ((x / keep) * mask.astype(x.dtype)).astype(x.dtype)
 
 
 def remat_module(cls: type[nn.Module], enabled: bool, static_argnums: tuple[int, ...]):
@@ -117,10 +118,10 @@ class ResidualBlock(nn.Module):
             shortcut = SubMConv3d(self.features, KernelSpec.cubic(1), name="i_branch")(x, level)
         y = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name, name="bn1")(x, level.valid, train)
         y = SubMConv3d(self.features, k3, impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
-                       name="conv1")(nn.relu(y), level)
+                       name="conv1")(lean_grad.relu(y), level)
         y = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name, name="bn2")(y, level.valid, train)
         y = SubMConv3d(self.features, k3, impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
-                       name="conv2")(nn.relu(y), level)
+                       name="conv2")(lean_grad.relu(y), level)
         return y + shortcut
 
 
@@ -147,7 +148,7 @@ class FocalLayer(nn.Module):
         c = self.cfg
         ctx = SubMConv3d(ctx.shape[-1], self.spec, use_bias=True, impl=c.conv_impl,
                          chunk_bytes=c.conv_chunk_bytes, name="ctx")(ctx, level)
-        return LayerNorm(self.cfg.ln_eps, name="ln")(jax.nn.gelu(ctx, approximate=False))
+        return LayerNorm(self.cfg.ln_eps, name="ln")(lean_grad.gelu(ctx))
 
 
 class SFPM(nn.Module):
@@ -175,8 +176,8 @@ class SFPM(nn.Module):
             ctx_last = jnp.where(switches.focal_levels == l + 1, ctx, ctx_last)
         if self.cfg.global_pool:
             pooled = ops.segment_mean(ctx_last.astype(jnp.float32), level.sample_id, num_frames)
-            ctx_global = jax.nn.gelu(ops.broadcast_segments(pooled, level.sample_id),
-                                     approximate=False).astype(ctx.dtype)
+            ctx_global = lean_grad.gelu(
+                ops.broadcast_segments(pooled, level.sample_id)).astype(ctx.dtype)
             ctx_all = ctx_all + switches.global_pool * ctx_global * gates[:, num_l:num_l + 1]
         modulator = SubMConv3d(c, KernelSpec.cubic(1), use_bias=True, name="h")(ctx_all, level)
         self.sow("intermediates", "gates", gates)
@@ -205,7 +206,7 @@ class SFPBlock(nn.Module):
         y = LayerNorm(self.cfg.ln_eps, name="norm2")(out)
         hidden = int(c * self.cfg.mlp_ratio)
         y = Dense(hidden, name="fc1")(y)
-        y = Dense(c, name="fc2")(jax.nn.gelu(y, approximate=False))
+        y = Dense(c, name="fc2")(lean_grad.gelu(y))
         out = out + drop_path(y, self.drop_path_rate, rng2, det)
         # Switched off, the block is the identity.
         return jnp.where(switches.sfp_blocks > 0, out, x)
@@ -227,7 +228,7 @@ class DownPath(nn.Module):
         nn.share_scope(self, self.down)
 
     def __call__(self, x: Array, level: Level, coarse: Level, train: bool) -> Array:
-        y = nn.relu(self.bn(x, level.valid, train))
+        y = lean_grad.relu(self.bn(x, level.valid, train))
         return self.down(y, level, coarse)
 
 
@@ -245,7 +246,7 @@ class UpPath(nn.Module):
         nn.share_scope(self, self.up)
 
     def __call__(self, x: Array, coarse: Level, fine: Level, train: bool) -> Array:
-        y = nn.relu(self.bn(x, coarse.valid, train))
+        y = lean_grad.relu(self.bn(x, coarse.valid, train))
         return self.up(y, coarse, fine)
 
 
@@ -282,7 +283,8 @@ class OutputLayer(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, level: Level, train: bool) -> Array:
-        return nn.relu(BatchNorm(self.cfg.bn_eps, self.cfg.bn_momentum, self.cfg.bn_axis_name, name="bn")(x, level.valid, train))
+        bn = BatchNorm(self.cfg.bn_eps, self.cfg.bn_momentum, self.cfg.bn_axis_name, name="bn")
+        return lean_grad.relu(bn(x, level.valid, train))
 
 
 class SFPNet(nn.Module):

@@ -20,7 +20,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sfpnet_jax.sparse import ops
+from sfpnet_jax.sparse import lean_grad, ops
 from sfpnet_jax.sparse.batch import Level
 from sfpnet_jax.sparse.tables import KernelSpec
 
@@ -148,12 +148,13 @@ class BatchNorm(nn.Module):
         if not train:
             return ops.batch_norm(x.astype(jnp.float32), ra_mean.value, ra_var.value, scale, bias,
                                   self.eps).astype(x.dtype)
-        mean, var, count = masked_moments(x, valid, self.axis_name)
+        y, mean, var, count = lean_grad.masked_batch_norm(x.astype(jnp.float32), valid, scale,
+                                                          bias, self.eps, self.axis_name)
         if not self.is_initializing():
             unbiased = var * count / jnp.maximum(count - 1.0, 1.0)
             ra_mean.value = (1 - self.momentum) * ra_mean.value + self.momentum * mean
             ra_var.value = (1 - self.momentum) * ra_var.value + self.momentum * unbiased
-        return ops.batch_norm(x.astype(jnp.float32), mean, var, scale, bias, self.eps).astype(x.dtype)
+        return y.astype(x.dtype)
 
 
 class LayerNorm(nn.Module):
@@ -166,4 +167,4 @@ class LayerNorm(nn.Module):
         c = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,))
         bias = self.param("bias", nn.initializers.zeros, (c,))
-        return ops.layer_norm(x.astype(jnp.float32), scale, bias, self.eps).astype(x.dtype)
+        return lean_grad.layer_norm(x.astype(jnp.float32), scale, bias, self.eps).astype(x.dtype)

@@ -104,6 +104,19 @@ def _check_chunk_bytes(chunk_bytes: int | None) -> int:
     return chunk_bytes
 
 
+def _zeros_after(shape, dtype, after) -> jax.Array:
+    """Zeros of ``shape`` that XLA cannot create before ``after`` exists.
+
+    A plain ``jnp.zeros`` depends on nothing, and XLA:CPU's scheduler creates such buffers at
+    the very start of the program: every backward-pass accumulator (``dW`` of every conv, and
+    its copy into the loop carry) was then held through the whole forward pass (paper step at
+    32.5k voxels: 0.7 GB at the peak). Tied to ``after`` (the incoming gradient, or the
+    layer's input) through an optimisation barrier on a scalar, the zeros are made when the
+    layer runs. Values are unchanged."""
+    zero = lax.optimization_barrier((jnp.zeros((), dtype), after))[0]
+    return jnp.broadcast_to(zero, shape)
+
+
 def _pad_rows(x: jax.Array, n: int) -> jax.Array:
     return jnp.concatenate([x, jnp.zeros((n,) + x.shape[1:], x.dtype)], axis=0)
 
@@ -323,7 +336,7 @@ def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
     sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub, w.shape[0])
     out_ext = _spare_slot(out_s, num_out)  # ascending within a tile (sentinel last)
-    buf0 = jnp.zeros((sub + 1, x.shape[1]), x.dtype)
+    buf0 = _zeros_after((sub + 1, x.shape[1]), x.dtype, x)
 
     def step(rows_in, rows_out_ext, wk, acc, buf):
         buf = lax.dynamic_update_slice(buf, _gather_rows(x, rows_in), (0, 0))
@@ -332,7 +345,7 @@ def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
 
     if _per_offset(w):
         rows, m, in_flat, out_flat = _chunk_plan(sub, w, in_s, out_s)
-        big0 = jnp.zeros((rows + 1, x.shape[1]), x.dtype)
+        big0 = _zeros_after((rows + 1, x.shape[1]), x.dtype, x)
 
         def init(k, carry):
             return _materialize(lax.dynamic_index_in_dim(w, k, 0, keepdims=False)), carry
@@ -376,11 +389,12 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
     num_in = x.shape[0]
     in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, num_in, sub, w.shape[0])
     in_ext = _spare_slot(in_s, num_in)
-    dw0 = jnp.zeros(w.shape, w.dtype)
+    dw0 = _zeros_after(w.shape, w.dtype, g)
     refs = (x, w, in_rows, out_rows, kernel, g)
 
     def buffers(rows):
-        return jnp.zeros((rows + 1, x.shape[1]), x.dtype), jnp.zeros((rows + 1, w.shape[-1]), x.dtype)
+        return (_zeros_after((rows + 1, x.shape[1]), x.dtype, g),
+                _zeros_after((rows + 1, w.shape[-1]), x.dtype, g))
 
     def step(rows_in_ext, rows_out, wkt, dwk, dx, bx, bg):
         """One sub-tile or chunk: its dx scattered into ``dx``, its dW[k] term added to ``dwk``."""
@@ -400,7 +414,7 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
         def init(k, carry):
             dx, dw, bufs = carry
             wkt = _materialize(lax.dynamic_index_in_dim(w, k, 0, keepdims=False).T)   # [D, C]
-            return wkt, (vary_like(jnp.zeros(w.shape[1:], w.dtype), refs), dx, bufs, dw)
+            return wkt, (vary_like(_zeros_after(w.shape[1:], w.dtype, g), refs), dx, bufs, dw)
 
         def inner(j, wkt, carry):
             dwk, dx, (bx, bg, bxc, bgc), dw = carry
@@ -436,7 +450,7 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
 def _scan_conv(x, w, in_rows, out_rows, kernel, num_out):
-    acc0 = jnp.zeros((num_out, w.shape[-1]), jnp.result_type(x, w))
+    acc0 = _zeros_after((num_out, w.shape[-1]), jnp.result_type(x, w), x)
     return _scan_forward(x, w, in_rows, out_rows, kernel, acc0)
 
 
@@ -447,7 +461,7 @@ def _scan_conv_fwd(x, w, in_rows, out_rows, kernel, num_out):
 
 def _scan_conv_bwd(num_out, res, g):
     x, w, in_rows, out_rows, kernel = res
-    dx, dw = _scan_backward(x, w, in_rows, out_rows, kernel, g, jnp.zeros(x.shape, x.dtype))
+    dx, dw = _scan_backward(x, w, in_rows, out_rows, kernel, g, _zeros_after(x.shape, x.dtype, g))
     return dx, dw, None, None, None
 
 
@@ -627,7 +641,7 @@ def _chunked_conv(x, w, in_rows, out_rows, kernel, num_out, center, chunk_bytes,
     if center >= 0:
         acc0 = jnp.dot(x, w[center], preferred_element_type=dt)
     else:
-        acc0 = jnp.zeros((num_out, w.shape[-1]), dt)
+        acc0 = _zeros_after((num_out, w.shape[-1]), dt, x)
     return _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped)
 
 
@@ -639,13 +653,13 @@ def _chunked_conv_fwd(x, w, in_rows, out_rows, kernel, num_out, center, chunk_by
 def _chunked_conv_bwd(num_out, center, chunk_bytes, grouped, res, g):
     x, w, in_rows, out_rows, kernel = res
     gx = g.astype(x.dtype)
-    dw0 = jnp.zeros(w.shape, w.dtype)
+    dw0 = _zeros_after(w.shape, w.dtype, gx)
     if center >= 0:
         dx0 = lax.dot_general(gx, w[center], (((1,), (1,)), ((), ()))).astype(x.dtype)
         dwc = lax.dot_general(x, gx, (((0,), (0,)), ((), ())))
         dw0 = dw0.at[center].set(dwc.astype(w.dtype))
     else:
-        dx0 = jnp.zeros(x.shape, x.dtype)
+        dx0 = _zeros_after(x.shape, x.dtype, gx)
     dx, dw = _chunked_backward(x, w, in_rows, out_rows, kernel, gx, dx0, dw0, chunk_bytes, grouped)
     return dx, dw, None, None, None
 
