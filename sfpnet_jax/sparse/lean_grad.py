@@ -28,13 +28,23 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from sfpnet_jax.sparse.ops import vary_like
+from sfpnet_jax.sparse.ops import vary_like, zero_after
 
 __all__ = ["gelu", "relu", "layer_norm", "masked_batch_norm"]
 
 Array = jax.Array
 _SQRT_HALF = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+def _recompute_from(x: Array, g: Array) -> Array:
+    """``x`` (a residual) as a value that exists only once the gradient ``g`` does: ``x + 0``
+    with the zero made from ``g`` (:func:`sfpnet_jax.sparse.ops.zero_after`). So XLA neither
+    merges the backward's recomputation with the forward's identical expressions (which
+    would keep the forward's intermediates alive after all, as ``jax.checkpoint``'s
+    ``prevent_cse`` guards against) nor computes it early and holds it through the forward
+    pass. Values are unchanged."""
+    return x + zero_after(g, x.dtype)
 
 
 # --- GELU (exact, erf form, as torch.nn.GELU()) ---------------------------------------------
@@ -50,6 +60,7 @@ def _gelu_fwd(x):
 
 
 def _gelu_bwd(x, g):
+    x = _recompute_from(x, g)
     cdf = lax.erfc(-x * jnp.asarray(_SQRT_HALF, x.dtype)) / 2
     pdf = jnp.exp(-(x * x) / 2) * jnp.asarray(_INV_SQRT_2PI, x.dtype)
     return (g * (cdf + x * pdf),)
@@ -107,6 +118,7 @@ def _layer_norm_fwd(x, scale, bias, eps):
 
 def _layer_norm_bwd(eps, res, g):
     x, mean, rstd, scale = res
+    x = _recompute_from(x, g)
     xhat = (x - mean) * rstd
     lead = tuple(range(g.ndim - 1))
     dscale = (g * xhat).sum(lead)
@@ -172,6 +184,7 @@ def _masked_batch_norm_fwd(x, valid, scale, bias, eps, axis_name):
 def _masked_batch_norm_bwd(eps, axis_name, res, cts):
     x, valid, mean, rstd, count, scale = res
     g = cts[0]                       # the statistics' cotangents are zero (stop_gradient)
+    x = _recompute_from(x, g)
     m = valid.astype(jnp.float32)[:, None]
     xhat = (x - mean) * rstd
     dscale = (g * xhat).sum(0)

@@ -31,6 +31,7 @@ Selection: the ``impl`` argument; ``"auto"`` reads the environment variable
 from __future__ import annotations
 
 import functools
+import math
 import os
 from typing import Literal
 
@@ -104,18 +105,27 @@ def _check_chunk_bytes(chunk_bytes: int | None) -> int:
     return chunk_bytes
 
 
+def zero_after(after: jax.Array, dtype) -> jax.Array:
+    """A scalar +0 of ``dtype`` that XLA cannot compute before ``after`` exists.
+
+    XLA:CPU's scheduler computes whatever depends on nothing (a ``jnp.zeros``), or only on
+    values of the forward pass (a backward pass's recomputation), as early as it can, and the
+    buffer is then held through the forward pass: every conv's ``dW`` accumulator and its loop
+    copy (paper step at 32.5k voxels: 0.7 GB at the peak), and the normalisations'
+    recomputed ``x_hat``. Made from one element of ``after`` (a layer's incoming gradient, or
+    its input), a buffer is made when the layer runs. (An optimisation barrier does not do it:
+    XLA:CPU expands barriers to control dependencies, which fusion drops.) The value is +0
+    whatever that element is (``inf``/NaN included); XLA cannot fold ``|a| * 0`` for floats,
+    so the dependence survives."""
+    if math.prod(after.shape) == 0:
+        return jnp.zeros((), dtype)
+    a = after.reshape(-1)[0].astype(jnp.float32)
+    return jnp.where(jnp.isfinite(a), jnp.abs(a) * 0.0, 0.0).astype(dtype)
+
+
 def _zeros_after(shape, dtype, after) -> jax.Array:
-    """Zeros of ``shape`` that XLA cannot create before ``after`` exists.
-
-    A plain ``jnp.zeros`` depends on nothing, and XLA:CPU's scheduler creates such buffers at
-    the very start of the program: every backward-pass accumulator (``dW`` of every conv, and
-    its copy into the loop carry) was then held through the whole forward pass (paper step at
-    32.5k voxels: 0.7 GB at the peak). Tied to ``after`` (the incoming gradient, or the
-    layer's input) through an optimisation barrier on a scalar, the zeros are made when the
-    layer runs. Values are unchanged."""
-    zero = lax.optimization_barrier((jnp.zeros((), dtype), after))[0]
-    return jnp.broadcast_to(zero, shape)
-
+    """Zeros of ``shape`` made when ``after`` exists (:func:`zero_after`)."""
+    return jnp.broadcast_to(zero_after(after, dtype), shape)
 
 def _pad_rows(x: jax.Array, n: int) -> jax.Array:
     return jnp.concatenate([x, jnp.zeros((n,) + x.shape[1:], x.dtype)], axis=0)
