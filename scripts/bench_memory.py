@@ -22,8 +22,9 @@ state included, is **extrapolated** from that fit (the nominal capacities; a JAX
 about 75 % of it by default, ``XLA_PYTHON_CLIENT_MEM_FRACTION`` raises that).
 
 ``--run-cpu`` (alias ``--run``) also runs the step of each point: on CPU the process's peak RSS
-(VmHWM) after compilation (state and batch allocated, program compiled) and in the steady state
-(VmHWM reset after compilation, then ``--steps`` steps), on a GPU ``peak_bytes_in_use`` of the
+(VmHWM) after compilation (state and batch allocated, program compiled), over the first step
+(VmHWM reset after compilation; its state is host memory and cannot be donated) and in the
+steady state (VmHWM reset after the first step, then ``--steps`` steps), on a GPU ``peak_bytes_in_use`` of the
 device and the median step time. ``--official DIR`` trains the authors' network one step at a
 time on the same frames (needs torch + spconv; skipped with a reason when they are missing) and
 reports its peak RSS next to ours.
@@ -162,6 +163,7 @@ def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str
     from harness.frames import paper_frame_batch
     from sfpnet_jax.model.sfpnet import Switches, count_params
     from sfpnet_jax.train import make_optimizer
+    from sfpnet_jax.train.heap import release_free_heap
     from sfpnet_jax.train.parallel import make_mesh, replicate, shard_batch
     from sfpnet_jax.train.state import create_train_state
     from sfpnet_jax.train.step import create_model, make_train_step
@@ -188,7 +190,7 @@ def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str
            "capacity_rows": int(valid.size), "host_prep_s": host_s,
            "backend": jax.default_backend(), "device": str(jax.local_devices()[0].device_kind)}
     if run_steps > 0:
-        state = replicate(jax.device_get(create_train_state(model_cfg, optimizer, 0)), mesh)
+        state = create_train_state(model_cfg, optimizer, 0)      # as the training loop holds it
         args = (state, shard_batch(host, mesh), replicate(key, mesh), replicate(sw, mesh))
     else:
         state = jax.eval_shape(lambda: create_train_state(model_cfg, optimizer, 0))
@@ -207,6 +209,8 @@ def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str
     out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] - out["alias_bytes"] + out["temp_bytes"]
     out["temp_bytes_per_voxel"] = out["temp_bytes"] / max(out["voxels"], 1)
     out["rss_hwm_after_compile_bytes"] = _vm("VmHWM")
+    out["rss_after_compile_untrimmed_bytes"] = _vm("VmRSS")
+    release_free_heap()                  # as the training loop does after a compile
     if run_steps > 0:
         out.update(_run(compiled, args, run_steps))
     return out
@@ -214,7 +218,8 @@ def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str
 
 def _run(compiled, args, steps: int) -> dict:
     """Run the compiled step ``steps`` + 1 times (the first is a warm-up), recording the
-    steady-state peak RSS (VmHWM reset after compilation) or the device's peak memory."""
+    first step's and the steady-state peak RSS (VmHWM reset after compilation and after the
+    first step) or the device's peak memory."""
     import jax
     import numpy as np
 
@@ -329,12 +334,13 @@ def print_tables(points: list[dict], fits: list[dict], official: list[dict]) -> 
               f"| {ratio} | {_gb(r.get('saved_residual_bytes'))} | {r['compile_s']:.0f} |")
     ran = [r for r in points if "step_s_median" in r]
     if ran:
-        print("\n| frames | lowering | remat | step s | RSS HWM after compile GB | steady-state RSS HWM GB "
-              "| device peak GB |")
-        print("|---|---|---|---|---|---|---|")
+        print("\n| frames | lowering | remat | step s | RSS HWM after compile GB | first step RSS HWM GB "
+              "| steady-state RSS HWM GB | device peak GB |")
+        print("|---|---|---|---|---|---|---|---|")
         for r in ran:
             print(f"| {r['frames_per_step']} x {r['size']} | {r['impl']} | {r['remat']} "
                   f"| {r['step_s_median']:.2f} | {_gb(r.get('rss_hwm_after_compile_bytes'))} "
+                  f"| {_gb(r.get('rss_first_step_hwm_bytes'))} "
                   f"| {_gb(r.get('rss_steady_hwm_bytes'))} | {_gb(r.get('device_peak_bytes'))} |")
     if fits:
         print("\nLargest per-device batch (extrapolated, state included; nominal capacity):")

@@ -35,6 +35,7 @@ from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches
 from sfpnet_jax.sparse.batch import ShapeStabilizer, SparseBatch
 from sfpnet_jax.sparse.ops import vary_like
+from sfpnet_jax.train.heap import release_free_heap
 from sfpnet_jax.train.metrics import confusion_matrix, format_table, segmentation_metrics
 from sfpnet_jax.train.parallel import AXIS, data_shards, entry_spec, fetch, make_mesh, place, shard_batch
 from sfpnet_jax.train.step import CHECK_VMA
@@ -178,7 +179,10 @@ class Evaluator:
             if pending + labelled > _INT32_MAX:
                 total += fetch(conf)
                 conf, pending = zeros(), 0
+            traces = self.num_traces
             conf = self._confusion_step(conf, variables, shard_batch(batch, self.mesh), switches)
+            if self.num_traces != traces:
+                release_free_heap()      # after a compile (sfpnet_jax.train.heap)
             pending += labelled
             frames += len(idx)
         total += fetch(conf)

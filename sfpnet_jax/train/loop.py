@@ -38,6 +38,7 @@ from sfpnet_jax.sparse.batch import ShapeStabilizer
 from sfpnet_jax.train import config as config_lib
 from sfpnet_jax.train.checkpoint import CheckpointManager, abstract_like
 from sfpnet_jax.train.evaluator import Evaluator
+from sfpnet_jax.train.heap import release_free_heap
 from sfpnet_jax.train.log_utils import ProgressBar, create_default_writer
 from sfpnet_jax.train.losses import frequency_class_weights, label_counts
 from sfpnet_jax.train.parallel import (agree_shapes, entry_spec, fetch, make_mesh, place, process_shard,
@@ -262,6 +263,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     wait_s, t_log = 0.0, time.perf_counter()
     t_start = time.perf_counter()
     first_step_s = float("nan")
+    shapes_compiled = -1
     step = start
     try:
         while step < end:
@@ -274,6 +276,9 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
             if step == start:                 # the compile: wait for it once, to time it
                 jax.block_until_ready(metrics)
                 first_step_s = time.perf_counter() - t1
+            if stabilize.num_shapes != shapes_compiled:   # this call compiled the step
+                shapes_compiled = stabilize.num_shapes
+                release_free_heap()           # the compiler's freed heap (sfpnet_jax.train.heap)
             pending.append(metrics)
             step += 1
             eval_now = evaluator is not None and (

@@ -112,7 +112,9 @@ def init_variables(model_cfg: SFPNetConfig, seed: int) -> dict:
 def create_train_state(model_cfg: SFPNetConfig, optimizer: optax.GradientTransformation,
                        seed: int) -> TrainState:
     """Step 0: ``init_variables(model_cfg, seed)`` and the optimizer's initial state."""
-    variables = jax.device_put(init_variables(model_cfg, seed))
+    # Copied (not aliased: on CPU device_put may wrap the NumPy buffers), so that the first
+    # training step can donate the state like every later one instead of holding a second copy.
+    variables = jax.device_put(init_variables(model_cfg, seed), may_alias=False)
     params = variables["params"]
     # compiled: one small program of zeros, where eager ``init`` dispatches one per leaf
     return TrainState(step=jnp.asarray(0, jnp.int32), params=params,
