@@ -114,19 +114,37 @@ def masked_moments(x: Array, valid: Array,
     """Per-channel mean and biased variance of the valid rows of ``x`` (float32), and their
     count; summed over ``axis_name`` when given (under ``shard_map``/``pmap``). Two-pass
     (centred) variance; an empty selection counts as one row."""
+    mean, var, count, _, _ = _moments(x, valid, axis_name)
+    return mean, var, count
+
+
+def _moments(x: Array, valid: Array, axis_name: str | None):
+    """:func:`masked_moments`, and the mean and variance once more typed as varying over
+    ``axis_name`` (the same values) for the normalisation under ``shard_map(check_vma=True)``.
+
+    Each cross-device sum is cast to varying right where it is taken (``ops.vary_like``, a
+    type-only cast, a no-op without the check), so that the backward pass sums the devices'
+    cotangents once per ``psum``, of the cotangent accumulated over all its uses, exactly as
+    without the check. Left to JAX, the cast goes onto every use of the (invariant) mean and
+    variance, and the backward sums per use and before the division by the count: the same
+    gradient up to float rounding, in another order."""
     x32 = x.astype(jnp.float32)
     m = valid.astype(jnp.float32)[:, None]
     count = m.sum()
     total = (x32 * m).sum(0)
+    total_v = total
     if axis_name is not None:
         count = jax.lax.psum(count, axis_name)
-        total = jax.lax.psum(total, axis_name)
+        total = jax.lax.psum(total_v, axis_name)
+        total_v = ops.vary_like(total, total_v)
     count = jnp.maximum(count, 1.0)
-    mean = total / count
-    sq = (jnp.square(x32 - mean) * m).sum(0)
+    mean_v = total_v / count
+    sq = (jnp.square(x32 - mean_v) * m).sum(0)
+    sq_v = sq
     if axis_name is not None:
-        sq = jax.lax.psum(sq, axis_name)
-    return mean, sq / count, count
+        sq = jax.lax.psum(sq_v, axis_name)
+        sq_v = ops.vary_like(sq, sq_v)
+    return total / count, sq / count, count, mean_v, sq_v / count
 
 
 class BatchNorm(nn.Module):
@@ -148,12 +166,14 @@ class BatchNorm(nn.Module):
         if not train:
             return ops.batch_norm(x.astype(jnp.float32), ra_mean.value, ra_var.value, scale, bias,
                                   self.eps).astype(x.dtype)
-        mean, var, count = masked_moments(x, valid, self.axis_name)
+        # the running estimates from the (replicated) statistics, the normalisation from their
+        # varying-typed copies (same values): see _moments
+        mean, var, count, mean_v, var_v = _moments(x, valid, self.axis_name)
         if not self.is_initializing():
             unbiased = var * count / jnp.maximum(count - 1.0, 1.0)
             ra_mean.value = (1 - self.momentum) * ra_mean.value + self.momentum * mean
             ra_var.value = (1 - self.momentum) * ra_var.value + self.momentum * unbiased
-        return ops.batch_norm(x.astype(jnp.float32), mean, var, scale, bias, self.eps).astype(x.dtype)
+        return ops.batch_norm(x.astype(jnp.float32), mean_v, var_v, scale, bias, self.eps).astype(x.dtype)
 
 
 class LayerNorm(nn.Module):
