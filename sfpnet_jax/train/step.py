@@ -29,15 +29,14 @@ __all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_ste
 # shard_map's varying-manual-axes check: every value is typed by the mesh axes it varies over,
 # so an output declared replicated (``P()``) that still varies over the device axis (a
 # forgotten ``psum``) fails to trace instead of silently returning one device's value. Every
-# shard_map of the training and evaluation steps passes this switch, and with it True they all
-# trace and run (the sparse convolution's loop carries are typed with ``ops.vary_like``; a
-# forgotten psum is caught: tests/test_vma.py). It stays False for now: on, the backward's
-# cross-device sums are placed by the varying-type rules (e.g. for the psum-ed BatchNorm
-# statistics), which reorders float sums; one device stays bit-identical, but the two-process
-# kill/resume loop against the one-process run (tests/test_multihost_loop.py) then differs in
-# validation mIoU by 1.5e-3 relative (0.020279 vs 0.020248 on its tiny 4-step model), past
-# that test's 1e-4, and whether that is only rounding has not been established.
-CHECK_VMA = False
+# shard_map of the training and evaluation steps passes this switch (tests/test_vma.py checks
+# that, and that a forgotten psum is caught). The check changes types, not values: the sparse
+# convolution's loop carries are typed with ``ops.vary_like``, the parameters enter the loss as
+# varying (below) and BatchNorm casts its psum-ed statistics to varying where it sums them
+# (``sparse.nn._moments``), so the backward's cross-device sums sit where they sit without the
+# check, and the gradients on 2 devices are bit-identical with the check on and off
+# (tests/test_vma.py).
+CHECK_VMA = True
 
 
 def create_model(model_cfg: SFPNetConfig) -> SFPNet:
