@@ -1,7 +1,10 @@
-"""Shared test setup: highest matmul precision, CPU, reference-vector location."""
+"""Shared test setup: highest matmul precision, CPU, reference-vector location, folders built
+once per session (shared by pytest-xdist's workers)."""
 
+import fcntl
 import os
 import pathlib
+import shutil
 
 import jax
 import pytest
@@ -28,6 +31,29 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 _huge_pages = huge_pages_environment(os.environ)
 if _huge_pages is not None:
     os.environ["GLIBC_TUNABLES"] = _huge_pages["GLIBC_TUNABLES"]
+
+
+def shared_dir(tmp_path_factory, name: str, build) -> pathlib.Path:
+    """``<session temp>/name``, built by ``build(path)`` once per test session: under pytest-xdist
+    the first worker to ask builds it while holding a file lock and the others wait for it and
+    read it (the pattern of pytest-xdist's docs for session fixtures), so an expensive fixture
+    (a training run) is paid once, not once per worker. Without xdist it is a plain session folder.
+    A build that raised is not reused: the next caller builds it again (and fails the same way)."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent                  # the session's folder, above each worker's own
+    path = root / name
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not (root / f"{name}.done").exists():
+                if path.exists():
+                    shutil.rmtree(path)
+                build(path)
+                (root / f"{name}.done").touch()
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return path
 
 
 def reference_dir() -> pathlib.Path:

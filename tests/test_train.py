@@ -15,6 +15,7 @@ from experiments import common, train
 from sfpnet_jax.data import pipeline as input_pipeline
 from sfpnet_jax.train import loop, read_jsonl
 from sfpnet_jax.train import config as train_config
+from tests.conftest import shared_dir
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -48,15 +49,16 @@ def tiny_config(tmp_cache: str, **over):
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("synthetic_cache"))
+    """The synthetic set's cache folder, shared by the workers (the set is written to a temporary
+    sibling and renamed into place, so concurrent first uses are safe)."""
+    return str(shared_dir(tmp_path_factory, "synthetic_cache", lambda p: p.mkdir()))
 
 
 @pytest.fixture(scope="module")
 def full_run(cache, tmp_path_factory):
-    """An uninterrupted 4-step run."""
-    full = tmp_path_factory.mktemp("full")
-    loop.train_and_evaluate(tiny_config(cache), full, quiet=True)
-    return full
+    """An uninterrupted 4-step run (built once per session; the tests only read it)."""
+    return shared_dir(tmp_path_factory, "full_run",
+                      lambda p: loop.train_and_evaluate(tiny_config(cache), p, quiet=True))
 
 
 def test_resume_continues_exactly(cache, full_run, tmp_path):
