@@ -107,3 +107,57 @@ def test_sfpm_branch_and_head_scales(params):
     assert abs(f.std() - 1 / math.sqrt(3 * 16)) < 0.1 / math.sqrt(3 * 16)
     assert abs(head.std() - 1 / math.sqrt(3 * 16)) < 0.15 / math.sqrt(3 * 16)
     assert np.abs(proj_bias).max() > 0.05 and np.abs(h_bias).max() > 0.05   # not zero biases
+
+
+def test_host_draw_is_the_formula_bit_for_bit():
+    """The in-place draw gives exactly ``((2u - 1) * b)`` in float32 of the leaf's stream."""
+    from sfpnet_jax.train.state import _init_module, _leaf_rng
+
+    leaves = {"kernel": jax.ShapeDtypeStruct((27, 5, 7), np.float32), "bias": jax.ShapeDtypeStruct((7,), np.float32)}
+    got = _init_module("/a/conv", leaves, 3)
+    bound = np.float32(1.0 / math.sqrt(27 * 5))
+    for name, leaf in leaves.items():
+        u = _leaf_rng(3, f"/a/conv/{name}").random(leaf.shape, np.float32)
+        want = ((2.0 * u - 1.0) * bound).astype(np.float32)
+        assert got[name].dtype == np.float32 and got[name].tobytes() == want.tobytes(), name
+
+
+def _assert_same_bits(a, b):
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+
+
+@pytest.mark.parametrize("clip", [None, 1.0])
+def test_create_train_state_equals_compiled_optimizer_init(clip):
+    """``create_train_state`` makes the optimizer's constant state on the host: the same tree,
+    dtypes and bits as ``jax.jit(optimizer.init)`` (with and without gradient clipping)."""
+    from sfpnet_jax.train import make_optimizer
+    from sfpnet_jax.train.state import create_train_state
+
+    optimizer, _ = make_optimizer({"total_steps": 10, "clip_grad_norm": clip})
+    state = create_train_state(CFG, optimizer, 3)
+    assert all(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(state))        # on the device
+    assert np.asarray(state.step).dtype == np.int32 and int(state.step) == 0
+    _assert_same_bits(state.params, init_variables(CFG, 3)["params"])
+    _assert_same_bits(state.opt_state, jax.jit(optimizer.init)(state.params))
+
+
+def test_init_opt_state_computes_a_state_that_depends_on_the_parameters():
+    """A state computed from the parameters' values is not taken for a constant."""
+    import jax.numpy as jnp
+    import optax
+
+    from sfpnet_jax.train.state import init_opt_state
+
+    params = {"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)}
+    computed = optax.GradientTransformation(
+        lambda p: (jnp.zeros([], jnp.int32), jax.tree_util.tree_map(jnp.ones_like, p),
+                   jax.tree_util.tree_map(lambda x: 2 * x, p)), None)
+    _assert_same_bits(init_opt_state(computed, params), jax.jit(computed.init)(params))
+    constant = optax.GradientTransformation(
+        lambda p: (jnp.zeros([], jnp.int32), jax.tree_util.tree_map(jnp.ones_like, p)), None)
+    got = init_opt_state(constant, params)
+    assert all(isinstance(x, np.ndarray) for x in jax.tree_util.tree_leaves(got))      # made on the host
+    _assert_same_bits(got, jax.jit(constant.init)(params))

@@ -22,11 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.extend import core as jex_core
 
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
 
-__all__ = ["TrainState", "init_variables", "init_variables_flax", "create_train_state"]
+__all__ = ["TrainState", "init_variables", "init_variables_flax", "init_opt_state", "create_train_state"]
 
 
 @struct.dataclass
@@ -64,7 +65,12 @@ def _init_module(path: str, leaves: dict, seed: int) -> dict:
         bound = 1.0 / np.sqrt(float(np.prod(shape[:-1])))
         for name, leaf in leaves.items():
             u = _leaf_rng(seed, f"{path}/{name}").random(leaf.shape, np.float32)
-            out[name] = ((2.0 * u - 1.0) * np.float32(bound)).astype(leaf.dtype)
+            # (2u - 1) * b in place: the same float32 operations as the expression, without its
+            # three temporaries (the paper model's 107M parameters: ~1 s of allocation)
+            np.multiply(u, np.float32(2.0), out=u)
+            np.subtract(u, np.float32(1.0), out=u)
+            np.multiply(u, np.float32(bound), out=u)
+            out[name] = u.astype(leaf.dtype, copy=False)
         return out
     if "scale" in names and names <= {"scale", "bias"}:
         return {name: (np.ones if name == "scale" else np.zeros)(leaf.shape, leaf.dtype)
@@ -109,11 +115,44 @@ def init_variables(model_cfg: SFPNetConfig, seed: int) -> dict:
             "batch_stats": _init_stats(abstract.get("batch_stats", {}))}
 
 
+def _constant_outputs(fn, *args) -> list | None:
+    """The outputs of ``fn(*args)`` as host arrays, when every one is a constant of the trace (a
+    literal, or a ``broadcast_in_dim`` of a literal: an optimizer's zeros and counts) and so does
+    not depend on ``args``' values; ``None`` when any output is computed."""
+    closed = jax.make_jaxpr(fn)(*args)
+    made_by = {eqn.outvars[0]: eqn for eqn in closed.jaxpr.eqns if len(eqn.outvars) == 1}
+    out = []
+    for v in closed.jaxpr.outvars:
+        if isinstance(v, jex_core.Literal):
+            out.append(np.asarray(v.val, v.aval.dtype))
+            continue
+        eqn = made_by.get(v)
+        if eqn is None or eqn.primitive.name != "broadcast_in_dim" or not isinstance(eqn.invars[0], jex_core.Literal):
+            return None
+        out.append(np.full(v.aval.shape, eqn.invars[0].val, v.aval.dtype))
+    return out
+
+
+def init_opt_state(optimizer: optax.GradientTransformation, params: Any) -> Any:
+    """``optimizer.init(params)``. When its state is constants (AdamW's: zeros and step counts),
+    they are made on the host and placed with the parameters' transfer, not compiled: a program of
+    one output per leaf took 1.5 s (default model) to 2.7 s (paper) of XLA compilation. Otherwise
+    (a state computed from the parameters) ``jax.jit(optimizer.init)``."""
+    leaves = _constant_outputs(optimizer.init, params)
+    if leaves is None:
+        return jax.jit(optimizer.init)(params)
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(jax.eval_shape(optimizer.init, params)), leaves)
+
+
 def create_train_state(model_cfg: SFPNetConfig, optimizer: optax.GradientTransformation,
                        seed: int) -> TrainState:
     """Step 0: ``init_variables(model_cfg, seed)`` and the optimizer's initial state."""
-    variables = jax.device_put(init_variables(model_cfg, seed))
-    params = variables["params"]
-    # compiled: one small program of zeros, where eager ``init`` dispatches one per leaf
-    return TrainState(step=jnp.asarray(0, jnp.int32), params=params,
-                      batch_stats=variables["batch_stats"], opt_state=jax.jit(optimizer.init)(params))
+    variables = init_variables(model_cfg, seed)
+    opt_state = init_opt_state(optimizer, variables["params"])
+    if any(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(opt_state)):
+        variables = jax.device_put(variables)           # computed on the device from them
+        return TrainState(step=jnp.asarray(0, jnp.int32), params=variables["params"],
+                          batch_stats=variables["batch_stats"], opt_state=opt_state)
+    # one transfer of everything (host arrays)
+    return jax.device_put(TrainState(step=np.asarray(0, np.int32), params=variables["params"],
+                                     batch_stats=variables["batch_stats"], opt_state=opt_state))
