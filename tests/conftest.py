@@ -77,9 +77,19 @@ def official_pth(official_small) -> pathlib.Path:
     return official_small / "state_dict_dataparallel.pth"
 
 
+# Modules of long tests (whole training runs, cold compiles of several minutes in all), run
+# before the others: pytest-xdist hands out tests in collection order, so at the end of the
+# alphabet they were the last thing one worker did while the other had nothing left (the longest
+# tests first is what keeps two workers busy to the end). Order within a module is kept.
+RUN_FIRST = ("test_train.py", "test_visualize.py")
+
+
 def pytest_collection_modifyitems(config, items):
     """Tests that read the authors' ``.pth`` carry the ``torch`` marker, so that CI can run
-    them on their own once the extra is installed (``-m torch``)."""
+    them on their own once the extra is installed (``-m torch``). The modules of
+    :data:`RUN_FIRST` go first."""
     for item in items:
         if "official_pth" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.torch)
+    rank = {name: i for i, name in enumerate(RUN_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))       # stable
