@@ -1,7 +1,10 @@
-"""Shared test setup: highest matmul precision, CPU, reference-vector location."""
+"""Shared test setup: highest matmul precision, CPU, reference-vector location, folders built
+once per session (shared by pytest-xdist's workers)."""
 
+import fcntl
 import os
 import pathlib
+import shutil
 
 import jax
 import pytest
@@ -30,6 +33,29 @@ if _huge_pages is not None:
     os.environ["GLIBC_TUNABLES"] = _huge_pages["GLIBC_TUNABLES"]
 
 
+def shared_dir(tmp_path_factory, name: str, build) -> pathlib.Path:
+    """``<session temp>/name``, built by ``build(path)`` once per test session: under pytest-xdist
+    the first worker to ask builds it while holding a file lock and the others wait for it and
+    read it (the pattern of pytest-xdist's docs for session fixtures), so an expensive fixture
+    (a training run) is paid once, not once per worker. Without xdist it is a plain session folder.
+    A build that raised is not reused: the next caller builds it again (and fails the same way)."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent                  # the session's folder, above each worker's own
+    path = root / name
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not (root / f"{name}.done").exists():
+                if path.exists():
+                    shutil.rmtree(path)
+                build(path)
+                (root / f"{name}.done").touch()
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return path
+
+
 def reference_dir() -> pathlib.Path:
     """Folder of the authors' test vectors: $SFPNET_REFERENCE_DIR, else ../shared/reference."""
     env = os.environ.get("SFPNET_REFERENCE_DIR")
@@ -51,9 +77,19 @@ def official_pth(official_small) -> pathlib.Path:
     return official_small / "state_dict_dataparallel.pth"
 
 
+# Modules of long tests (whole training runs, cold compiles of several minutes in all), run
+# before the others: pytest-xdist hands out tests in collection order, so at the end of the
+# alphabet they were the last thing one worker did while the other had nothing left (the longest
+# tests first is what keeps two workers busy to the end). Order within a module is kept.
+RUN_FIRST = ("test_train.py", "test_visualize.py")
+
+
 def pytest_collection_modifyitems(config, items):
     """Tests that read the authors' ``.pth`` carry the ``torch`` marker, so that CI can run
-    them on their own once the extra is installed (``-m torch``)."""
+    them on their own once the extra is installed (``-m torch``). The modules of
+    :data:`RUN_FIRST` go first."""
     for item in items:
         if "official_pth" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.torch)
+    rank = {name: i for i, name in enumerate(RUN_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))       # stable
