@@ -32,10 +32,10 @@ __all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_ste
 # shard_map of the training and evaluation steps passes this switch (tests/test_vma.py checks
 # that, and that a forgotten psum is caught). The check changes types, not values: the sparse
 # convolution's loop carries are typed with ``ops.vary_like``, the parameters enter the loss as
-# varying (below) and BatchNorm casts its psum-ed statistics to varying where it sums them
-# (``sparse.nn._moments``), so the backward's cross-device sums sit where they sit without the
-# check, and the gradients on 2 devices are bit-identical with the check on and off
-# (tests/test_vma.py).
+# varying (below) and BatchNorm's backward is a hand-written VJP that sums its per-channel
+# reductions over the devices itself (``sparse.lean_grad.masked_batch_norm``), so the
+# backward's cross-device sums sit where they sit without the check, and the gradients on 2
+# devices are bit-identical with the check on and off (tests/test_vma.py).
 CHECK_VMA = True
 
 
