@@ -164,7 +164,9 @@ def test_two_processes_killed_and_rerun_equal_one_process(tmp_path):
     # +-lr either way. Measured over the 4 steps: 1.1e-4 relative L2 on the worst tensor, and
     # (the model is at 2 % mIoU, its predictions near ties) 4e-5 absolute on the validation
     # mIoU, while the logged losses agree to 1.1e-7 (checked below at 1e-4). The bounds below
-    # keep a 2x / 25x margin on the measured differences.
+    # keep a 2x / 25x margin on the measured differences. (They stay sensitive to rounding: in
+    # this model one BatchNorm output feeding a ReLU sits ~2e-7 from zero after step 1, and a
+    # summation order that flips it moves the step-2 gradient by ~1e-3.)
     assert rerun["miou"] == pytest.approx(one["miou"], abs=1e-3)
     a, b = np.load(tmp_path / "rerun0.json.npz"), np.load(tmp_path / "one0.json.npz")
     assert len(a.files) == len(b.files)
