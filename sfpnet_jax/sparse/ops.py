@@ -127,6 +127,7 @@ def _zeros_after(shape, dtype, after) -> jax.Array:
     """Zeros of ``shape`` made when ``after`` exists (:func:`zero_after`)."""
     return jnp.broadcast_to(zero_after(after, dtype), shape)
 
+
 def _pad_rows(x: jax.Array, n: int) -> jax.Array:
     return jnp.concatenate([x, jnp.zeros((n,) + x.shape[1:], x.dtype)], axis=0)
 
