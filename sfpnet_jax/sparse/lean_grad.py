@@ -30,7 +30,7 @@ from jax import lax
 
 from sfpnet_jax.sparse.ops import vary_like, zero_after
 
-__all__ = ["gelu", "relu", "layer_norm", "masked_batch_norm"]
+__all__ = ["gelu", "relu", "layer_norm", "masked_batch_norm", "masked_moments"]
 
 Array = jax.Array
 _SQRT_HALF = 1.0 / math.sqrt(2.0)
@@ -150,23 +150,28 @@ def masked_batch_norm(x: Array, valid: Array, scale: Array, bias: Array, eps: fl
     return y, lax.stop_gradient(mean), lax.stop_gradient(var), lax.stop_gradient(count)
 
 
-def _bn_moments(x, m, axis_name):
+def masked_moments(x: Array, valid: Array,
+                   axis_name: str | None = None) -> tuple[Array, Array, Array]:
+    """Per-channel mean and biased variance of the valid rows of ``x`` (float32), and their
+    count; summed over ``axis_name`` when given (under ``shard_map``/``pmap``). Two-pass
+    (centred) variance; an empty selection counts as one row."""
+    x32 = x.astype(jnp.float32)
+    m = valid.astype(jnp.float32)[:, None]
     count = m.sum()
-    total = (x * m).sum(0)
+    total = (x32 * m).sum(0)
     if axis_name is not None:
         count = lax.psum(count, axis_name)
         total = lax.psum(total, axis_name)
     count = jnp.maximum(count, 1.0)
     mean = total / count
-    sq = (jnp.square(x - mean) * m).sum(0)
+    sq = (jnp.square(x32 - mean) * m).sum(0)
     if axis_name is not None:
         sq = lax.psum(sq, axis_name)
     return mean, sq / count, count
 
 
 def _bn_forward(x, valid, scale, bias, eps, axis_name):
-    m = valid.astype(jnp.float32)[:, None]
-    mean, var, count = _bn_moments(x, m, axis_name)
+    mean, var, count = masked_moments(x, valid, axis_name)
     rstd = lax.rsqrt(var + eps)
     return (x - mean) * rstd * scale + bias, mean, var, count, rstd
 

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from sfpnet_jax.sparse import lean_grad, ops
+from sfpnet_jax.sparse.lean_grad import masked_moments
 from sfpnet_jax.sparse.batch import Level
 from sfpnet_jax.sparse.tables import KernelSpec
 
@@ -107,26 +108,6 @@ class UpConv3d(nn.Module):
         kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
         return ops.up_conv(x, kernel.astype(x.dtype), fine.down, fine.capacity, impl=self.impl,
                            chunk_bytes=self.chunk_bytes)
-
-
-def masked_moments(x: Array, valid: Array,
-                   axis_name: str | None = None) -> tuple[Array, Array, Array]:
-    """Per-channel mean and biased variance of the valid rows of ``x`` (float32), and their
-    count; summed over ``axis_name`` when given (under ``shard_map``/``pmap``). Two-pass
-    (centred) variance; an empty selection counts as one row."""
-    x32 = x.astype(jnp.float32)
-    m = valid.astype(jnp.float32)[:, None]
-    count = m.sum()
-    total = (x32 * m).sum(0)
-    if axis_name is not None:
-        count = jax.lax.psum(count, axis_name)
-        total = jax.lax.psum(total, axis_name)
-    count = jnp.maximum(count, 1.0)
-    mean = total / count
-    sq = (jnp.square(x32 - mean) * m).sum(0)
-    if axis_name is not None:
-        sq = jax.lax.psum(sq, axis_name)
-    return mean, sq / count, count
 
 
 class BatchNorm(nn.Module):
