@@ -20,9 +20,11 @@ from __future__ import annotations
 from typing import Any
 
 import flax.linen as nn
+import flax.linen.transforms as nn_transforms
 import jax
 import jax.numpy as jnp
 from flax import struct
+from flax.core import lift as flax_lift
 
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.sparse import lean_grad, ops
@@ -91,15 +93,38 @@ def drop_path(x: Array, rate: float, rng: Array | None, deterministic: bool) -> 
     return ((x / keep) * mask.astype(x.dtype)).astype(x.dtype)
 
 
+def _recompute_after_grad(fn, variables=True, rngs=True):
+    """The lifted (scope-level) form of :func:`sfpnet_jax.sparse.lean_grad.recompute_in_backward`,
+    packed the way ``flax.core.lift.checkpoint`` packs ``jax.checkpoint``: the module's
+    variables and rngs enter as arguments, so the recomputation sees the same parameters, the
+    same BatchNorm statistics in and the same dropout keys."""
+
+    def inner(scope_fn, repack_fn, variable_groups, rng_groups, *args):
+        def pure(variable_groups, rng_groups, *args):
+            scope = scope_fn(variable_groups, rng_groups)
+            y = fn(scope, *args)
+            return y, repack_fn(scope)
+
+        # argument 2 is the module's input x: the recomputation starts from x + 0(grad)
+        return lean_grad.recompute_in_backward(pure, (variable_groups, rng_groups, *args),
+                                               offset_argnum=2)
+
+    return flax_lift.pack(inner, (variables,), (variables,), (rngs,), name="remat")
+
+
 def remat_module(cls: type[nn.Module], enabled: bool, static_argnums: tuple[int, ...]):
     """``cls`` itself, or (``enabled``) its rematerialised version: in the backward pass the
-    module's forward is recomputed from its inputs instead of keeping its activations (JAX's
-    default checkpoint policy: nothing inside is saved). Parameter names are unchanged, so
-    checkpoints and the authors' weights apply either way. ``static_argnums`` count ``self``
-    as 0 (Python values such as ``train`` must be static)."""
+    module's forward is recomputed from its inputs instead of keeping its activations (nothing
+    inside is saved). Not ``nn.remat``: on XLA:CPU ``jax.checkpoint``'s recomputation is
+    scheduled next to the forward pass and saves nothing, so the recomputation here starts only
+    once the gradient arrives (:func:`sfpnet_jax.sparse.lean_grad.recompute_in_backward`).
+    Parameter names are unchanged, so checkpoints and the authors' weights apply either way.
+    Python arguments (``train``, ``num_frames``; ``static_argnums``, counting ``self`` as 0)
+    stay static."""
     if not enabled:
         return cls
-    return nn.remat(cls, static_argnums=static_argnums, prevent_cse=True)
+    del static_argnums  # non-array arguments are static in recompute_in_backward
+    return nn_transforms.lift_transform(_recompute_after_grad, cls)
 
 
 class ResidualBlock(nn.Module):

@@ -30,7 +30,7 @@ from jax import lax
 
 from sfpnet_jax.sparse.ops import vary_like, zero_after
 
-__all__ = ["gelu", "relu", "layer_norm", "masked_batch_norm", "masked_moments"]
+__all__ = ["gelu", "relu", "layer_norm", "masked_batch_norm", "masked_moments", "recompute_in_backward"]
 
 Array = jax.Array
 _SQRT_HALF = 1.0 / math.sqrt(2.0)
@@ -206,3 +206,70 @@ def _masked_batch_norm_bwd(eps, axis_name, res, cts):
 
 
 _masked_batch_norm.defvjp(_masked_batch_norm_fwd, _masked_batch_norm_bwd)
+
+
+# --- Rematerialisation that XLA:CPU cannot schedule early ------------------------------------
+
+def _is_array(x) -> bool:
+    return isinstance(x, (jax.Array, jax.core.Tracer)) or hasattr(x, "__jax_array__")
+
+
+def recompute_in_backward(fun, args: tuple, offset_argnum: int = 0):
+    """``fun(*args)``, keeping only ``args`` for the backward pass, which recomputes ``fun``.
+
+    ``jax.checkpoint`` does the same, but on XLA:CPU its recomputation depends only on forward
+    values, so the scheduler runs it as early as it can, next to the forward pass, and holds
+    its intermediates until they are used: the memory is not saved (docs/memory.md). Here the
+    backward recomputes from ``args[offset_argnum] + 0`` with the zero made from the incoming
+    gradient (:func:`sfpnet_jax.sparse.ops.zero_after`), so the recomputation can only run when
+    the gradient reaches this function, and XLA cannot merge it with the forward's identical
+    expressions either (what ``prevent_cse`` guards against). Forward values are unchanged.
+
+    ``args`` may hold pytrees with integer arrays (neighbour tables), PRNG keys and Python
+    values; only array leaves are inputs of the custom VJP (non-array leaves are static). Values
+    ``fun`` closes over are hoisted with ``jax.closure_convert``, the way the JAX docs make a
+    closure safe for ``jax.custom_vjp``.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    is_dyn = [_is_array(a) for a in leaves]
+    dyn = [a for a, d in zip(leaves, is_dyn) if d]
+    static = [None if d else a for a, d in zip(leaves, is_dyn)]
+    # Which dynamic leaves belong to ``args[offset_argnum]`` (they get the gradient-made zero).
+    offset_leaves = set()
+    counter = 0
+    for i, a in enumerate(args):
+        sub = jax.tree_util.tree_leaves(a)
+        for leaf in sub:
+            if _is_array(leaf):
+                if i == offset_argnum and jnp.issubdtype(leaf.dtype, jnp.inexact):
+                    offset_leaves.add(counter)
+                counter += 1
+
+    def flat_fun(*dyn_leaves):
+        it = iter(dyn_leaves)
+        full = [next(it) if d else s for d, s in zip(is_dyn, static)]
+        return fun(*jax.tree_util.tree_unflatten(treedef, full))
+
+    converted, consts = jax.closure_convert(flat_fun, *dyn)
+
+    @jax.custom_vjp
+    def call(*xs):
+        return converted(*xs)
+
+    def call_fwd(*xs):
+        return converted(*xs), xs
+
+    def call_bwd(xs, g):
+        g_leaves = [c for c in jax.tree_util.tree_leaves(g)
+                    if jnp.issubdtype(c.dtype, jnp.inexact) and c.size]
+        # the largest cotangent is the output's (others may be instantiated zeros, which XLA
+        # would fold)
+        anchor = max(g_leaves, key=lambda c: c.size)
+        xs = list(xs)
+        for i in offset_leaves:
+            xs[i] = xs[i] + zero_after(anchor, xs[i].dtype)
+        _, vjp = jax.vjp(converted, *xs)
+        return vjp(g)
+
+    call.defvjp(call_fwd, call_bwd)
+    return call(*dyn, *consts)
