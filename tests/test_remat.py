@@ -53,10 +53,14 @@ def test_remat_gives_the_same_loss_grads_and_stats(setup):
     assert SMALL.remat == "none" and SMALL.drop_path_rate > 0
     base = _compiled_step(SMALL, batch, variables, r)
     l0, s0, g0 = _run(base, batch, variables)
-    # (its memory effect is measured by scripts/bench_memory.py, not asserted here: on XLA:CPU
-    # this config's compiled temporaries do not shrink, see docs/memory.md)
+    temps0 = base.memory_analysis().temp_size_in_bytes
     for mode in ("block", "level"):
         comp = _compiled_step(SMALL.replace(remat=mode), batch, variables, r)
+        # The recomputation starts from the incoming gradient, so XLA cannot run it early and
+        # hold it through the forward pass (as it does with nn.remat, whose temporaries here
+        # did not shrink): measured 3.23 -> 2.29 MB on this config.
+        temps = comp.memory_analysis().temp_size_in_bytes
+        assert temps < 0.85 * temps0, (mode, temps, temps0)
         l1, s1, g1 = _run(comp, batch, variables)
         np.testing.assert_array_equal(np.asarray(l1), np.asarray(l0), err_msg=mode)
         for a, b in zip(jax.tree_util.tree_leaves((g1, s1)), jax.tree_util.tree_leaves((g0, s0))):
