@@ -55,6 +55,16 @@ def torch_bias_init(fan_in: int):
     return init
 
 
+def _init_output(rows: int, features: int, dtype) -> Array:
+    """What a convolution returns while ``Module.init`` runs: zeros of its output's shape.
+
+    Initialisation only needs the parameters' shapes and initial values, which do not depend
+    on the convolutions' outputs (BatchNorm statistics are not updated during ``init``); the
+    rulebook loops of every convolution made tracing ``init`` (``jax.eval_shape`` in
+    :func:`sfpnet_jax.train.state.init_variables`) about 60 % of ``create_train_state``."""
+    return jnp.zeros((rows, features), dtype)
+
+
 class SubMConv3d(nn.Module):
     """Submanifold convolution of kernel ``spec`` on one level; kernel ``[K, C_in, C_out]``
     (C-order kernel index), optional bias. A 1x1x1 kernel is a plain matmul (no rulebook)."""
@@ -75,6 +85,8 @@ class SubMConv3d(nn.Module):
         bias = None if bias is None else bias.astype(x.dtype)
         if self.spec.volume == 1:
             return ops.pointwise_conv(x, kernel[0], bias)
+        if self.is_initializing():
+            return _init_output(x.shape[0], self.features, x.dtype)
         return ops.subm_conv(x, kernel, level.rulebook(self.spec), self.spec, bias, impl=self.impl,
                              chunk_bytes=self.chunk_bytes)
 
@@ -90,6 +102,8 @@ class DownConv3d(nn.Module):
     @nn.compact
     def __call__(self, x: Array, fine: Level, coarse: Level) -> Array:
         kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
+        if self.is_initializing():
+            return _init_output(coarse.capacity, self.features, x.dtype)
         return ops.down_conv(x, kernel.astype(x.dtype), fine.down, coarse.capacity, impl=self.impl,
                              chunk_bytes=self.chunk_bytes)
 
@@ -106,6 +120,8 @@ class UpConv3d(nn.Module):
     def __call__(self, x: Array, coarse: Level, fine: Level) -> Array:
         del coarse  # the pairs live in fine.down; the argument keeps the direction explicit
         kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
+        if self.is_initializing():
+            return _init_output(fine.capacity, self.features, x.dtype)
         return ops.up_conv(x, kernel.astype(x.dtype), fine.down, fine.capacity, impl=self.impl,
                            chunk_bytes=self.chunk_bytes)
 
