@@ -4,7 +4,9 @@
 # bench_memory.py on the device (the paper step's compiled memory per lowering, and the step run
 # for real: peak device memory from memory_stats() and step time). Everything lands in $OUT
 # (logs and JSON); each part has its own time limit so that one hang does not take the rest.
-# SFPNET_DEVICE_CHECK_PARTS picks parts (default: tests,sparse,train,memory).
+# SFPNET_DEVICE_CHECK_PARTS picks parts (default: tests,sparse,train,memory,memory_remat; the
+# device tool's 600 s per call fits them when each stays under its limit, else run the parts in
+# two calls: SFPNET_DEVICE_CHECK_PARTS=tests,sparse,train then =memory,memory_remat).
 #
 #   OUT=/some/folder bash scripts/device_check.sh            # on the lent machine
 #   OUT=/tmp/dc SFPNET_DEVICE_CHECK_QUICK=1 bash scripts/device_check.sh   # dry run on a CPU
@@ -38,7 +40,7 @@ fi
 python -c "import jax; print(jax.__version__, jax.default_backend(), jax.devices())" \
     | tee -a "$OUT/machine.txt"
 
-parts="${SFPNET_DEVICE_CHECK_PARTS:-tests,sparse,train,memory}"
+parts="${SFPNET_DEVICE_CHECK_PARTS:-tests,sparse,train,memory,memory_remat}"
 want() { [[ ",$parts," == *",$1,"* ]]; }
 
 if [ "$quick" = 1 ]; then
@@ -48,6 +50,8 @@ if [ "$quick" = 1 ]; then
     want train && part bench_train 400 python scripts/bench_train.py --configs default --steps 2 --json "$OUT/bench_train.json"
     want memory && part bench_memory 1500 python scripts/bench_memory.py --config default --points 30k:1 \
         --impls scan,chunked --run --steps 1 --timeout 700 --json "$OUT/bench_memory.json"
+    want memory_remat && part bench_memory_remat 900 python scripts/bench_memory.py --config default --points 30k:1 \
+        --impls chunked --remat block --run --steps 1 --timeout 800 --json "$OUT/bench_memory_remat.json"
 else
     want tests && part flat_tests 100 python -m pytest -q -p no:cacheprovider tests/test_sparse_ops.py tests/test_sparse_perf_invariants.py -k flat
     want tests && part accel_tests 100 python -m pytest -q -p no:cacheprovider tests/test_accelerator_lowering.py
@@ -57,6 +61,10 @@ else
     # step time of the accelerator lowering next to flat's (grouped = ragged_dot at 30k only)
     want memory && part bench_memory 240 python scripts/bench_memory.py --points 30k:1,115k:1 \
         --impls chunked,flat --run --steps 3 --timeout 110 --json "$OUT/bench_memory.json"
+    # the paper batch (8 x ~115k voxels) with the accelerator lowering and remat=block, run:
+    # does it fit one device, and at what step time (XLA:CPU's analysis: 21.05 GB peak)
+    want memory_remat && part bench_memory_remat 200 python scripts/bench_memory.py --points 115k:8 \
+        --impls chunked --remat block --run --steps 2 --timeout 190 --json "$OUT/bench_memory_remat.json"
     want memory_grouped && part bench_memory_grouped 150 python scripts/bench_memory.py --points 30k:1 \
         --impls grouped --run --steps 3 --timeout 140 --json "$OUT/bench_memory_grouped.json"
 fi
