@@ -132,3 +132,35 @@ def test_backward_keeps_one_array_per_call(data):
     assert big(lambda x: _plain_bn(x, valid, scale, bias, 1e-4)[0].sum(), x) >= 2 * n
     assert big(lambda x: lean_grad.masked_batch_norm(x, valid, scale, bias, 1e-4)[0].sum(), x) == 0
     assert big(lambda x: lean_grad.relu(lean_grad.gelu(x)).sum(), x) == n   # relu keeps its output
+
+
+def test_recompute_in_backward_matches_autodiff_and_keeps_only_its_inputs(data):
+    """The remat unit: values equal to the plain function's, gradients equal to its autodiff
+    (for the array arguments, a closed-over traced value included), integer tables and Python
+    values passed through, and nothing of the function's inside kept for the backward."""
+    x, valid, w, scale, bias = data
+    rows = jnp.asarray(np.random.default_rng(1).permutation(37).astype(np.int32))
+
+    def unit(args, rows, power):          # args: (x, scale); rows: int gather; power: Python int
+        y, s = args
+        h = lean_grad.gelu(y[rows] * s) ** power
+        return jnp.tanh(h) * s + y
+
+    def loss(x, scale, bias, recompute):
+        def fun(args, rows, power):
+            return unit(args, rows, power) + bias     # ``bias`` is closed over (a tracer here)
+        if recompute:
+            out = lean_grad.recompute_in_backward(fun, ((x, scale), rows, 2))
+        else:
+            out = fun((x, scale), rows, 2)
+        return (out * w).sum(), out
+
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2), has_aux=True), static_argnums=3)
+    (g0, out0), (g1, out1) = grad(x, scale, bias, False), grad(x, scale, bias, True)
+    np.testing.assert_array_equal(np.asarray(out1), np.asarray(out0))
+    for a, b in zip(g1, g0):
+        _close(a, b, 1e-6)
+    # the backward keeps the unit's inputs, not its [37, 12] intermediates (tanh, gelu, ...)
+    kept = saved_residuals(lambda x, s, b: loss(x, s, b, True)[0], x, scale, bias)
+    big = [why for aval, why in kept if aval.shape == (37, 12)]
+    assert sorted(big) == ["from a constant", "from the argument x"], big   # w (the loss's) and x
