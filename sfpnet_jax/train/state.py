@@ -133,15 +133,18 @@ def _constant_outputs(fn, *args) -> list | None:
     return out
 
 
-def init_opt_state(optimizer: optax.GradientTransformation, params: Any) -> Any:
-    """``optimizer.init(params)``. When its state is constants (AdamW's: zeros and step counts),
-    they are made on the host and placed with the parameters' transfer, not compiled: a program of
-    one output per leaf took 1.5 s (default model) to 2.7 s (paper) of XLA compilation. Otherwise
-    (a state computed from the parameters) ``jax.jit(optimizer.init)``."""
-    leaves = _constant_outputs(optimizer.init, params)
+def init_opt_state(optimizer: optax.GradientTransformation, params: Any, *,
+                   stacked: bool = False) -> Any:
+    """``optimizer.init(params)`` (``stacked``: ``jax.vmap(optimizer.init)`` over the leading
+    entry axis of stacked parameters). When its state is constants (AdamW's: zeros and step
+    counts), they are made on the host and placed with the parameters' transfer, not compiled: a
+    program of one output per leaf took 1.5 s (default model) to 2.7 s (paper) of XLA
+    compilation. Otherwise (a state computed from the parameters) it is jitted."""
+    init = jax.vmap(optimizer.init) if stacked else optimizer.init
+    leaves = _constant_outputs(init, params)
     if leaves is None:
-        return jax.jit(optimizer.init)(params)
-    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(jax.eval_shape(optimizer.init, params)), leaves)
+        return jax.jit(init)(params)
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(jax.eval_shape(init, params)), leaves)
 
 
 def create_train_state(model_cfg: SFPNetConfig, optimizer: optax.GradientTransformation,

@@ -17,10 +17,11 @@ from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import Switches
-from sfpnet_jax.train.state import TrainState, init_variables
+from sfpnet_jax.train.state import TrainState, init_opt_state, init_variables
 
 __all__ = ["Variant", "Entry", "entries_for", "stack", "index", "stacked_switches",
            "init_stacked_variables", "create_stacked_state"]
@@ -67,8 +68,13 @@ def entries_for(variants: Sequence[Variant], seeds: Sequence[int]) -> list[Entry
 
 
 def stack(trees: Sequence[Any]) -> Any:
-    """Pytrees of equal structure -> one pytree with a leading axis."""
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+    """Pytrees of equal structure -> one pytree with a leading axis (host arrays stay on the
+    host: one ``jnp.stack`` per leaf shape would compile a program each)."""
+    def stack_leaf(*xs):
+        if all(isinstance(x, (np.ndarray, np.generic)) for x in xs):
+            return np.stack(xs)
+        return jnp.stack([jnp.asarray(x) for x in xs])
+    return jax.tree_util.tree_map(stack_leaf, *trees)
 
 
 def index(tree: Any, i: int) -> Any:
@@ -91,6 +97,9 @@ def create_stacked_state(model_cfg: SFPNetConfig, optimizer, seeds: Sequence[int
     """A TrainState with a leading entry axis (slice i: ``create_train_state(.., seeds[i])``)."""
     variables = init_stacked_variables(model_cfg, seeds)
     params = variables["params"]
-    return TrainState(step=jnp.zeros((len(seeds),), jnp.int32), params=params,
-                      batch_stats=variables["batch_stats"],
-                      opt_state=jax.jit(jax.vmap(optimizer.init))(params))
+    opt_state = init_opt_state(optimizer, params, stacked=True)
+    # one transfer of everything, copied (not aliased to the host arrays) so that the first
+    # step can donate it
+    return jax.device_put(TrainState(step=np.zeros((len(seeds),), np.int32), params=params,
+                                     batch_stats=variables["batch_stats"], opt_state=opt_state),
+                          may_alias=False)
