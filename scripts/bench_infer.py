@@ -3,11 +3,15 @@ program (and its start-up), onnxruntime, the authors' PyTorch eval forward, and
 ``Segmenter.segment_stream`` against ``segment`` one frame at a time.
 
     python scripts/bench_infer.py [--configs default,paper] [--repeats 10] [--stream_frames 50]
-                                  [--onnx default] [--official DIR] [--json J]
+                                  [--paper_stream_frames 8] [--paper_lidar 64x1900]
+                                  [--onnx default] [--official DIR] [--no_starts] [--json J]
 
 Per configuration (``default``: the synthetic config's model on bench_train's simulated
 spinning frame at 0.2 m; ``paper``: the paper configuration at 0.1 m, bench_train's
-``paper_frame_batch``), with random weights (latency does not depend on their values):
+``paper_frame_batch``; ``--paper_lidar BEAMSxAZIMUTH``: the paper configuration's frames from a
+spinning LiDAR with that many beams and azimuth steps instead, e.g. ``64x1900``: 112,613
+points, 45,399 voxels at 0.1 m for seed 0), with random weights (latency does not depend on
+their values):
 
 1. this process (Flax): the jitted model (``model.apply``, eval mode) on the frame's own batch;
    the export (``sfpnet_jax.deploy.export.export_model``; buckets from the frames used) and,
@@ -19,7 +23,7 @@ spinning frame at 0.2 m; ``paper``: the paper configuration at 0.1 m, bench_trai
    time and the load average beside it), on a copy of the export without compiled code, once
    with an empty compile cache (``runtime_cold_start``: XLA compiles) and once from the cache
    that start filled (``runtime_compile_cache``), then on the precompiled export (``runtime``:
-   the saved executables); there also p50/p95 per frame
+   the saved executables; ``--no_starts`` leaves out the first two starts); there also p50/p95 per frame
    of host preparation (voxelize, tables, padding) and of the exported program; onnxruntime with
    1 and 2 threads; frames/s of ``segment_stream`` vs ``segment`` over ``--stream_frames``
    frames (one run of each, interleaved twice, best of the two);
@@ -63,15 +67,33 @@ def _timed(fn, repeats: int) -> dict:
     return _stats(out)
 
 
-def model_and_frames(which: str, count: int):
-    """Config, model config and ``count`` simulated frames (bench_train's frame and configs)."""
+def lidar_of(text: str | None):
+    """``"64x1900"`` -> the simulator's spinning ``LidarSpec`` with 64 beams and 1900 azimuth
+    steps; None or ``""`` -> None (the default spinning LiDAR)."""
+    if not text:
+        return None
+    import dataclasses
+
+    from sfpnet_jax.data.simulator import LIDARS
+
+    beams, _, azimuth = text.lower().partition("x")
+    try:
+        b, a = int(beams), int(azimuth)
+    except ValueError:
+        raise SystemExit(f"--paper_lidar: expected BEAMSxAZIMUTH (e.g. 64x1900), got {text!r}") from None
+    return dataclasses.replace(LIDARS["spinning"], n_beams=b, n_azimuth=a)
+
+
+def model_and_frames(which: str, count: int, lidar=None):
+    """Config, model config and ``count`` simulated frames (bench_train's frame and configs;
+    ``lidar``: a simulator ``LidarSpec`` for every frame instead of the default spinning one)."""
     from sfpnet_jax.data import simulate_frame
 
     from harness.frames import paper_frame_batch
 
     voxel = 0.1 if which == "paper" else 0.2
-    config, info, model_cfg, frames, _, _, _ = paper_frame_batch(which, voxel, 1, "float32")
-    frames += [simulate_frame("spinning", seed=s) for s in range(1, count)]
+    config, info, model_cfg, frames, _, _, _ = paper_frame_batch(which, voxel, 1, "float32", lidar)
+    frames += [simulate_frame("spinning" if lidar is None else lidar, seed=s) for s in range(1, count)]
     return config, info, model_cfg, frames
 
 
@@ -85,10 +107,12 @@ def parent(which: str, args, tmp: pathlib.Path) -> dict:
     from sfpnet_jax.sparse.voxelize import voxelize
     from sfpnet_jax.train.state import init_variables
 
-    config, info, model_cfg, frames = model_and_frames(which, args.stream_frames)
+    lidar = lidar_of(args.paper_lidar) if which == "paper" else None
+    config, info, model_cfg, frames = model_and_frames(which, args.stream_frames, lidar)
     variables = init_variables(model_cfg, 0)
     voxel, pr = float(config.voxel_size), tuple(config.point_range) or None
     res = {"config": which, "voxel_size": voxel, "points_per_frame": int(len(frames[0].points)),
+           "lidar": None if lidar is None else {"beams": lidar.n_beams, "azimuth": lidar.n_azimuth},
            "params": int(sum(np.size(x) for x in jax.tree_util.tree_leaves(variables["params"])))}
     # the jitted model on frame 0's own batch (the library's path)
     v = voxelize(frames[0].points, voxel, mode="mean", point_range=pr)
@@ -199,7 +223,7 @@ def child(export_dir: str, frames_file: str, repeats: int, onnx: bool, full: boo
     return res
 
 
-def official_eval(official_dir: str, which: str, repeats: int) -> dict:
+def official_eval(official_dir: str, which: str, repeats: int, lidar=None) -> dict:
     """The authors' eval forward (torch.no_grad) on the benchmark frame's voxels, 1 and 2 threads."""
     try:
         import torch
@@ -210,21 +234,11 @@ def official_eval(official_dir: str, which: str, repeats: int) -> dict:
 
     from harness.official import build_semantic, import_backbone
 
-    backbone = import_backbone(official_dir)
+    backbone = import_backbone(official_dir)        # CPU positional embedding patched there
     import spconv.pytorch as spconv
 
     from sfpnet_jax.sparse.voxelize import voxelize
 
-    orig_pe = backbone.Cosine_aug.forward
-
-    def cpu_pe(self, xyz):
-        # theirs moves a tensor to xyz.get_device(), which is -1 for a CPU tensor (as bench_train)
-        if xyz.get_device() < 0:
-            xyz = xyz.view_as(xyz)
-            xyz.get_device = lambda: "cpu"
-        return orig_pe(self, xyz)
-
-    backbone.Cosine_aug.forward = cpu_pe
     # spconv's CPU path asserts "cpu don't support act and bias" in its inference branch (bias
     # fused into the kernel): on CPU its convolutions take the training branch (bias added
     # after; a strided conv's index generation also builds its backward pairs), still under
@@ -239,7 +253,7 @@ def official_eval(official_dir: str, which: str, repeats: int) -> dict:
 
     SparseConvolution.forward = cpu_conv_forward
 
-    config, info, mc, frames = model_and_frames(which, 1)
+    config, info, mc, frames = model_and_frames(which, 1, lidar)
     v = voxelize(frames[0].points, float(config.voxel_size), mode="mean",
                  point_range=tuple(config.point_range) or None)
     coords = np.concatenate([np.zeros((v.num_voxels, 1), np.int64), v.coords.astype(np.int64)], 1)
@@ -250,7 +264,8 @@ def official_eval(official_dir: str, which: str, repeats: int) -> dict:
     f_t = torch.from_numpy(v.feats)
     xyz = torch.from_numpy(v.xyz.copy())
     ids = torch.zeros(v.num_voxels, dtype=torch.long)
-    out = {"torch": torch.__version__}
+    out = {"torch": torch.__version__, "spconv": __import__("spconv").__version__,
+           "voxels": int(v.num_voxels), "threads_timed": [1, 2]}
     for threads in (1, 2):
         torch.set_num_threads(threads)
         with torch.no_grad():
@@ -265,6 +280,11 @@ def main(argv=None) -> int:
     ap.add_argument("--configs", default="default,paper")
     ap.add_argument("--repeats", type=int, default=10, help="timed calls per measurement (paper: min(repeats, 5))")
     ap.add_argument("--stream_frames", type=int, default=50, help="frames of the stream (paper: min(this, 8))")
+    ap.add_argument("--paper_stream_frames", type=int, default=8, help="frames of the paper config's stream")
+    ap.add_argument("--paper_lidar", default=None, metavar="BEAMSxAZIMUTH",
+                    help="the paper config's frames from this spinning LiDAR (e.g. 64x1900)")
+    ap.add_argument("--no_starts", action="store_true",
+                    help="leave out the starts without saved executables (cold, compile cache)")
     ap.add_argument("--onnx", default="default", help="configs also exported and timed as ONNX")
     ap.add_argument("--official", default=None, help="the authors' repository (DIR/model/backbone.py)")
     ap.add_argument("--json", default=None)
@@ -290,16 +310,16 @@ def main(argv=None) -> int:
         tmp = pathlib.Path(tmp)
         for which in args.configs.split(","):
             reps = min(args.repeats, 5) if which == "paper" else args.repeats
-            frames = min(args.stream_frames, 8) if which == "paper" else args.stream_frames
+            frames = args.paper_stream_frames if which == "paper" else args.stream_frames
             sub = argparse.Namespace(**{**vars(args), "repeats": reps, "stream_frames": frames})
             res = parent(which, sub, tmp)
             # the copy without compiled code: the first start compiles and fills its
             # xla_cache, the second starts from that cache; then the precompiled export
             # (saved executables, aot/) with all measurements
             nocomp = str(tmp / f"{which}_nocompiled")
-            for key, folder, n in (("runtime_cold_start", nocomp, -reps),
-                                   ("runtime_compile_cache", nocomp, -reps),
-                                   ("runtime", str(tmp / which), reps)):
+            starts = [] if args.no_starts else [("runtime_cold_start", nocomp, -reps),
+                                                 ("runtime_compile_cache", nocomp, -reps)]
+            for key, folder, n in starts + [("runtime", str(tmp / which), reps)]:
                 r = subprocess.run([sys.executable, __file__, "--_child", folder,
                                     str(tmp / f"{which}_frames.npz"), str(n)],
                                    capture_output=True, text=True, cwd=REPO,
@@ -309,7 +329,8 @@ def main(argv=None) -> int:
                     raise SystemExit(f"runtime child failed:\n{r.stderr[-3000:]}")
                 res[key] = json.loads(line[len("RESULT "):])
             if args.official:
-                res["official"] = official_eval(args.official, which, reps)
+                lidar = lidar_of(args.paper_lidar) if which == "paper" else None
+                res["official"] = official_eval(args.official, which, reps, lidar)
             else:
                 res["official"] = {"skipped": "no --official DIR given"}
             results["configs"].append(res)
