@@ -4,6 +4,7 @@ pipeline's frames/s, and optionally the embedded default run end to end.
 
     python scripts/bench_train.py [--configs paper,default] [--steps 5] [--json PATH]
                                   [--profile] [--official DIR [--torch_threads 1] [--rounds R]]
+                                  [--paper_voxel_size 0.1] [--paper_lidar BEAMSxAZIMUTH]
                                   [--pipeline] [--default-run]
 
 Each configuration runs in its own subprocess so that peak memory (max RSS) is its own. The
@@ -28,6 +29,10 @@ embedding's device); their files are not edited. Needs torch and spconv (``spcon
 With ``--rounds R`` (R > 1) the two paper-config steps are interleaved: both networks stay warm
 in their own processes and take turns, ``--steps`` steps each per round, and the reported ratio
 is the median of the R rounds' ratios, so a shared machine's drift hits both sides alike.
+
+``--paper_lidar BEAMSxAZIMUTH`` (e.g. ``32x1500`` with ``--paper_voxel_size 0.05``: 32,541
+voxels, bench_memory's "30k" frame) gives the paper configuration (ours and the authors') the
+frames of a spinning LiDAR with that many beams and azimuth steps instead of the default one.
 
 The pieces live elsewhere: FLOP counting, tile utilisation and the per-layer profile in
 ``sfpnet_jax.train.step_profile``; the benchmark frame, the authors' network, the interleaved
@@ -57,7 +62,7 @@ from harness.rounds import interleaved_rounds, serve_rounds  # noqa: E402
 
 
 def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str = "float32",
-               profile: bool = False, serve: bool = False) -> dict:
+               profile: bool = False, serve: bool = False, lidar=None) -> dict:
     """Runs inside a subprocess: time the training step of one configuration (state replicated
     on the mesh, as the training loop holds it, so the step compiles once)."""
     import jax
@@ -74,7 +79,8 @@ def step_bench(which: str, steps: int, voxel_size: float, batch: int, dtype: str
                                                step_layers, tile_utilization, trace_categories,
                                                useful_flops)
 
-    config, info, model_cfg, frames, fv, host, t_host = paper_frame_batch(which, voxel_size, batch, dtype)
+    config, info, model_cfg, frames, fv, host, t_host = paper_frame_batch(
+        which, voxel_size, batch, dtype, lidar if which == "paper" else None)
     opt_cfg = config.optimizer.copy_and_resolve_references()
     opt_cfg.total_steps = 1000
     opt_cfg.clip_grad_norm = None
@@ -202,6 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--batch", type=int, default=1, help="frames per step")
     ap.add_argument("--paper_voxel_size", type=float, default=0.1)
+    ap.add_argument("--paper_lidar", default=None, metavar="BEAMSxAZIMUTH",
+                    help="the paper config's frames from this spinning LiDAR (e.g. 32x1500)")
     ap.add_argument("--pipeline", action="store_true", help="also measure the input pipeline")
     ap.add_argument("--default-run", action="store_true", help="also run the default training end to end")
     ap.add_argument("--default-run-plot", default=None, help="learning-curve PNG of --default-run")
@@ -234,6 +242,7 @@ def run_configs(args, configs: list[str], interleave: bool) -> tuple[list[dict],
     def child_cmd(which: str) -> list[str]:
         cmd = [sys.executable, __file__, "--_child", which, "--steps", str(args.steps), "--batch", str(args.batch),
                "--paper_voxel_size", str(args.paper_voxel_size), "--dtype", args.dtype]
+        cmd += ["--paper_lidar", args.paper_lidar] if args.paper_lidar else []
         return cmd + (["--profile"] if args.profile else [])
 
     results, off, round_ratios = [], None, None
@@ -259,7 +268,8 @@ def run_configs(args, configs: list[str], interleave: bool) -> tuple[list[dict],
 def official_cmd(args) -> list[str]:
     """The child command timing the authors' network (``--_official``)."""
     return [sys.executable, __file__, "--_official", str(args.official), "--steps", str(args.steps),
-            "--paper_voxel_size", str(args.paper_voxel_size), "--torch_threads", str(args.torch_threads)]
+            "--paper_voxel_size", str(args.paper_voxel_size), "--torch_threads", str(args.torch_threads)] + (
+                ["--paper_lidar", args.paper_lidar] if args.paper_lidar else [])
 
 
 def print_steps(results: list[dict], dtype: str) -> None:
@@ -322,14 +332,19 @@ def main(argv=None) -> int:
         plot_from_json(args.plot_from, args.default_run_plot)
         return 0
     if args._official:
+        from harness.frames import lidar_of
         from harness.official import official_bench
 
         print("RESULT" + json.dumps(official_bench(args._official, args.steps, args.paper_voxel_size,
-                                                   args.torch_threads, args._serve)), flush=True)
+                                                   args.torch_threads, args._serve,
+                                                   lidar_of(args.paper_lidar))), flush=True)
         return 0
     if args._child:
+        from harness.frames import lidar_of
+
         print("RESULT" + json.dumps(step_bench(args._child, args.steps, args.paper_voxel_size, args.batch,
-                                               args.dtype, args.profile, args._serve)), flush=True)
+                                               args.dtype, args.profile, args._serve,
+                                               lidar_of(args.paper_lidar))), flush=True)
         return 0
     if args.rounds < 1:
         ap.error("--rounds must be >= 1")

@@ -8,6 +8,26 @@ from __future__ import annotations
 import time
 
 
+def lidar_of(text: str | None):
+    """``"64x1900"`` -> the simulator's spinning ``LidarSpec`` with 64 beams and 1900 azimuth
+    steps (the ``--paper_lidar`` flag of ``bench_train`` and ``bench_infer``); None or ``""``
+    -> None (the default spinning LiDAR, 32 x 1100)."""
+    if not text:
+        return None
+    import dataclasses
+
+    from sfpnet_jax.data.simulator import LIDARS
+
+    beams, _, azimuth = text.lower().partition("x")
+    try:
+        b, a = int(beams), int(azimuth)
+    except ValueError:
+        raise SystemExit(f"--paper_lidar: expected BEAMSxAZIMUTH (e.g. 64x1900), got {text!r}") from None
+    if b < 1 or a < 1:
+        raise SystemExit(f"--paper_lidar: beams and azimuth steps must be >= 1, got {text!r}")
+    return dataclasses.replace(LIDARS["spinning"], n_beams=b, n_azimuth=a)
+
+
 def paper_frame_batch(which: str, voxel_size: float, batch: int, dtype: str, lidar=None):
     """Config, model config, voxelized frames and the packed host batch of the benchmark
     (``lidar``: a simulator ``LidarSpec`` for the frames instead of the default spinning one).
