@@ -27,7 +27,8 @@ about 75 % of it by default, ``XLA_PYTHON_CLIENT_MEM_FRACTION`` raises that).
 steady state (VmHWM reset after the first step, then ``--steps`` steps), on a GPU ``peak_bytes_in_use`` of the
 device and the median step time. ``--official DIR`` trains the authors' network one step at a
 time on the same frames (needs torch + spconv; skipped with a reason when they are missing) and
-reports its peak RSS next to ours.
+reports its peak RSS next to ours, measured the same way: the total peak (up to and including
+the first step) and the steady state (VmHWM reset after the first step).
 """
 
 from __future__ import annotations
@@ -246,7 +247,7 @@ def _run(compiled, args, steps: int) -> dict:
 
 def official_point(official_dir: str, size: str, steps: int) -> dict:
     """In a subprocess: the authors' network (torch + spconv) on the same frame, one frame per
-    step: peak RSS (and VmHWM before the first step) and step time."""
+    step: total and steady-state peak RSS (``harness.official.official_bench``) and step time."""
     try:
         import spconv  # noqa: F401
         import torch  # noqa: F401
@@ -255,8 +256,7 @@ def official_point(official_dir: str, size: str, steps: int) -> dict:
     from harness.official import official_bench
 
     out = official_bench(official_dir, steps, VOXEL_SIZE, 1, lidar=lidar_spec(size))
-    out["size"] = size
-    out["rss_hwm_bytes"] = _vm("VmHWM")
+    out["size"] = size              # peak_rss_mb: total peak; rss_steady_hwm_bytes: steady state
     return out
 
 
@@ -358,7 +358,8 @@ def print_tables(points: list[dict], fits: list[dict], official: list[dict]) -> 
             print(f"\nauthors' model at {o.get('size')}: error ({o['error']})")
         else:
             print(f"\nauthors' model at {o['size']} ({o['voxels_per_frame']:.0f} voxels): step "
-                  f"{o['step_s_median']:.2f} s, peak RSS {o['peak_rss_mb'] / 1024:.2f} GB")
+                  f"{o['step_s_median']:.2f} s, peak RSS {o['peak_rss_mb'] * 2**20 / 1e9:.2f} GB "
+                  f"(first step included), steady-state RSS HWM {_gb(o.get('rss_steady_hwm_bytes'))} GB")
 
 
 def main(argv=None) -> int:

@@ -112,11 +112,35 @@ def build_semantic(backbone, mc):
         unet_layers=list(mc.unet_layers))
 
 
+def _vm_bytes(field: str) -> int | None:
+    """A ``/proc/self/status`` field (VmHWM, VmRSS) in bytes; None where there is none."""
+    try:
+        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _reset_hwm() -> bool:
+    """Reset the process's VmHWM to its current RSS (Linux ``clear_refs`` 5)."""
+    try:
+        pathlib.Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
 def official_bench(official_dir: str, steps: int, voxel_size: float, threads: int,
                    serve: bool = False, lidar=None) -> dict:
     """Runs inside a subprocess: the authors' ``Semantic`` network, paper configuration, one
     frame (the same voxels as ours), AdamW; median train step after warm-up (``serve``: the
-    steps come in rounds, :func:`harness.rounds.serve_rounds`)."""
+    steps come in rounds, :func:`harness.rounds.serve_rounds`).
+
+    Memory as ``bench_memory --run-cpu`` measures ours: ``peak_rss_mb`` is the process's peak
+    RSS up to and including the first step (its total peak), ``rss_steady_hwm_bytes`` the peak
+    over the timed steps after VmHWM was reset following the first step (the steady state)."""
     import numpy as np
     import torch
 
@@ -153,9 +177,13 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
         opt.step()
         return loss.item()
 
+    rss_before_first = _vm_bytes("VmRSS")
     t0 = time.perf_counter()
     loss = step()
     first = time.perf_counter() - t0
+    total_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    first_hwm = _vm_bytes("VmHWM")
+    hwm_reset = _reset_hwm()
 
     def run_steps(k: int) -> list[float]:
         nonlocal loss
@@ -173,6 +201,8 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
             "params": sum(p.numel() for p in net.parameters()), "first_step_s": first,
             "step_s_median": float(np.median(times)), "step_s_all": times, "step_s_rounds": rounds,
             "loss": loss,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "peak_rss_mb": max(total_peak_mb, (first_hwm or 0) / 2**20),
+            "rss_before_first_step_bytes": rss_before_first, "rss_first_step_hwm_bytes": first_hwm,
+            "hwm_reset": hwm_reset, "rss_steady_hwm_bytes": _vm_bytes("VmHWM") if hwm_reset else None,
             "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
             "loss_fn": "cross-entropy (theirs trains with their own loss; the loss is negligible in time)"}
