@@ -27,8 +27,8 @@ about 75 % of it by default, ``XLA_PYTHON_CLIENT_MEM_FRACTION`` raises that).
 steady state (VmHWM reset after the first step, then ``--steps`` steps), on a GPU ``peak_bytes_in_use`` of the
 device and the median step time. ``--official DIR`` trains the authors' network one step at a
 time on the same frames (needs torch + spconv; skipped with a reason when they are missing) and
-reports its peak RSS next to ours, measured the same way: the total peak (up to and including
-the first step) and the steady state (VmHWM reset after the first step).
+reports its peak RSS next to ours, measured the same way: through the first step, in the steady
+state (VmHWM reset after the first step) and the whole run's peak (the larger).
 """
 
 from __future__ import annotations
@@ -359,7 +359,7 @@ def print_tables(points: list[dict], fits: list[dict], official: list[dict]) -> 
         else:
             print(f"\nauthors' model at {o['size']} ({o['voxels_per_frame']:.0f} voxels): step "
                   f"{o['step_s_median']:.2f} s, peak RSS {o['peak_rss_mb'] * 2**20 / 1e9:.2f} GB "
-                  f"(first step included), steady-state RSS HWM {_gb(o.get('rss_steady_hwm_bytes'))} GB")
+                  f"(whole run), steady-state RSS HWM {_gb(o.get('rss_steady_hwm_bytes'))} GB")
 
 
 def main(argv=None) -> int:

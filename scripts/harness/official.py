@@ -138,9 +138,10 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
     frame (the same voxels as ours), AdamW; median train step after warm-up (``serve``: the
     steps come in rounds, :func:`harness.rounds.serve_rounds`).
 
-    Memory as ``bench_memory --run-cpu`` measures ours: ``peak_rss_mb`` is the process's peak
-    RSS up to and including the first step (its total peak), ``rss_steady_hwm_bytes`` the peak
-    over the timed steps after VmHWM was reset following the first step (the steady state)."""
+    Memory as ``bench_memory --run-cpu`` measures ours: ``rss_first_step_hwm_bytes`` is the
+    process's peak RSS up to and including the first step, ``rss_steady_hwm_bytes`` the peak over
+    the timed steps after VmHWM was reset following the first step (the steady state), and
+    ``peak_rss_mb`` (MiB) the larger of the two: the whole run's peak."""
     import numpy as np
     import torch
 
@@ -196,13 +197,14 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
 
     rounds = serve_rounds(run_steps, steps) if serve else [run_steps(steps)]
     times = [t for r in rounds for t in r]
+    steady_hwm = _vm_bytes("VmHWM") if hwm_reset else None
     return {"config": "official", "torch_threads": threads, "torch": torch.__version__,
             "spconv": __import__("spconv").__version__, "voxels_per_frame": float(n),
             "params": sum(p.numel() for p in net.parameters()), "first_step_s": first,
             "step_s_median": float(np.median(times)), "step_s_all": times, "step_s_rounds": rounds,
             "loss": loss,
-            "peak_rss_mb": max(total_peak_mb, (first_hwm or 0) / 2**20),
+            "peak_rss_mb": max(total_peak_mb, (first_hwm or 0) / 2**20, (steady_hwm or 0) / 2**20),
             "rss_before_first_step_bytes": rss_before_first, "rss_first_step_hwm_bytes": first_hwm,
-            "hwm_reset": hwm_reset, "rss_steady_hwm_bytes": _vm_bytes("VmHWM") if hwm_reset else None,
+            "hwm_reset": hwm_reset, "rss_steady_hwm_bytes": steady_hwm,
             "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
             "loss_fn": "cross-entropy (theirs trains with their own loss; the loss is negligible in time)"}
