@@ -67,23 +67,6 @@ def _timed(fn, repeats: int) -> dict:
     return _stats(out)
 
 
-def lidar_of(text: str | None):
-    """``"64x1900"`` -> the simulator's spinning ``LidarSpec`` with 64 beams and 1900 azimuth
-    steps; None or ``""`` -> None (the default spinning LiDAR)."""
-    if not text:
-        return None
-    import dataclasses
-
-    from sfpnet_jax.data.simulator import LIDARS
-
-    beams, _, azimuth = text.lower().partition("x")
-    try:
-        b, a = int(beams), int(azimuth)
-    except ValueError:
-        raise SystemExit(f"--paper_lidar: expected BEAMSxAZIMUTH (e.g. 64x1900), got {text!r}") from None
-    return dataclasses.replace(LIDARS["spinning"], n_beams=b, n_azimuth=a)
-
-
 def model_and_frames(which: str, count: int, lidar=None):
     """Config, model config and ``count`` simulated frames (bench_train's frame and configs;
     ``lidar``: a simulator ``LidarSpec`` for every frame instead of the default spinning one)."""
@@ -106,6 +89,8 @@ def parent(which: str, args, tmp: pathlib.Path) -> dict:
     from sfpnet_jax.sparse.batch import FrameVoxels, build_batch
     from sfpnet_jax.sparse.voxelize import voxelize
     from sfpnet_jax.train.state import init_variables
+
+    from harness.frames import lidar_of
 
     lidar = lidar_of(args.paper_lidar) if which == "paper" else None
     config, info, model_cfg, frames = model_and_frames(which, args.stream_frames, lidar)
@@ -329,6 +314,8 @@ def main(argv=None) -> int:
                     raise SystemExit(f"runtime child failed:\n{r.stderr[-3000:]}")
                 res[key] = json.loads(line[len("RESULT "):])
             if args.official:
+                from harness.frames import lidar_of
+
                 lidar = lidar_of(args.paper_lidar) if which == "paper" else None
                 res["official"] = official_eval(args.official, which, reps, lidar)
             else:
