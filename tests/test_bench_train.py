@@ -75,3 +75,19 @@ def test_plot_from_a_json_without_a_default_run_names_the_file(bench, tmp_path):
     saved.write_text('{"steps": []}')
     with pytest.raises(UserInputError, match=r"steps_only.json: no 'default_run' result"):
         bench.main(["--plot-from", str(saved), "--default-run-plot", str(tmp_path / "x.png")])
+
+
+def test_paper_lidar_flag_builds_the_spinning_spec(bench):
+    """``--paper_lidar BEAMSxAZIMUTH`` (bench_train, bench_infer): the simulator's spinning LiDAR
+    with those beams and azimuth steps, the rest of its spec unchanged; malformed values exit."""
+    from harness.frames import lidar_of
+    from sfpnet_jax.data.simulator import LIDARS
+
+    spec = lidar_of("64x1900")
+    assert (spec.n_beams, spec.n_azimuth, spec.num_rays) == (64, 1900, 64 * 1900)
+    base = LIDARS["spinning"]
+    assert (spec.kind, spec.elev_deg, spec.max_range) == (base.kind, base.elev_deg, base.max_range)
+    assert lidar_of(None) is None and lidar_of("") is None
+    for bad in ("64", "64x", "x1900", "0x1900", "sixtyfour"):
+        with pytest.raises(SystemExit, match="--paper_lidar"):
+            lidar_of(bad)
