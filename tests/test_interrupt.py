@@ -1,6 +1,6 @@
 """Ctrl-C and SIGTERM stop a training run cleanly: exit code 130, no traceback, no leaked
 shared memory or semaphores from grain's worker processes, and the last checkpoint restores
-(the run resumes from it)."""
+(the run resumes from it); a run that ends normally leaves nothing behind either."""
 
 import os
 import pathlib
@@ -65,9 +65,75 @@ def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
     assert "Traceback" not in second.stderr, second.stderr[-3000:]
     assert not list(workdir.glob("checkpoints/*.damaged"))
     common.load_variables(workdir=str(workdir))
-    # Known defect, reported as an expected failure once everything above holds: closing grain's
-    # multi-process pipeline with batches still in flight leaves their shared-memory segments to
-    # Python's resource tracker (90-150 "leaked shared_memory objects" at exit).
-    leaks = [ln for done in (first, second) for ln in done.stderr.splitlines() if "leaked" in ln]
-    if leaks:
-        pytest.xfail("grain left shared memory to the resource tracker: " + leaks[0].strip())
+    for done in (first, second):                          # grain's workers left nothing behind
+        assert "leaked" not in done.stderr, done.stderr[-3000:]
+
+
+def test_normal_exit_leaves_no_shared_memory(tmp_path):
+    """A short run with worker processes (training and validation) exits with nothing left to
+    Python's resource tracker, and its checkpoint restores. The settings are those of
+    tests/test_train.py's runs (same programs: the compilation cache has them)."""
+    from experiments import common
+
+    workdir = tmp_path / "run"
+    over = {"dataset_kwargs.num_frames": 6, "voxel_size": 0.4, "model.m": 8, "model.layers": "(8, 12, 16)",
+            "model.block_reps": 1, "model.unet_layers": "(1, 2, 3)", "model.drop_path_rate": 0.0,
+            "batch_size": 2, "num_train_steps": 4, "num_workers": 2, "checkpoint_every_steps": 2,
+            "log_every_steps": 1, "eval_every_epochs": 100, "eval_max_frames": 1, "shape_warmup_batches": 2}
+    cmd = [sys.executable, "-m", "experiments.train", f"--workdir={workdir}"] + [
+        f"--config.{k}={v}" for k, v in over.items()]
+    env = dict(os.environ, SFPNET_JAX_CACHE_DIR=str(tmp_path / "cache"))
+    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "final val mIoU" in done.stdout                   # it validated (with workers too)
+    assert "leaked" not in done.stderr, done.stderr[-3000:]
+    assert "Traceback" not in done.stderr, done.stderr[-3000:]
+    common.load_variables(workdir=str(workdir))
+
+
+ORPHAN_SCRIPT = r"""
+import multiprocessing as mp, sys, time
+sys.path.insert(0, {repo!r})
+from tests.test_train import tiny_config
+from sfpnet_jax.data import pipeline
+from sfpnet_jax.train import config as train_config
+
+if __name__ == "__main__":
+    cfg = tiny_config({cache!r}, num_workers=2)
+    batches = pipeline.train_batches(train_config.make_dataset(cfg, "train"), cfg, train_config.model_config(cfg),
+                                     1, 0)
+    next(batches)
+    print("WORKERS", *[p.pid for p in mp.active_children() if "prefetch" in p.name], flush=True)
+    time.sleep(600)
+"""
+
+
+def test_workers_end_when_their_parent_is_killed(tmp_path):
+    """A parent killed with SIGKILL (it can stop nothing) leaves no worker running on."""
+    script = tmp_path / "orphan.py"
+    script.write_text(ORPHAN_SCRIPT.format(repo=str(REPO), cache=str(tmp_path / "cache")))
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        line = p.stdout.readline()
+        assert line.startswith("WORKERS"), line
+        pids = [int(x) for x in line.split()[1:]]
+        assert len(pids) == 2
+        p.kill()
+        p.wait(timeout=60)
+        deadline = time.monotonic() + 30
+        alive = pids
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.2)
+            alive = [pid for pid in pids if _running(pid)]
+        assert not alive, f"workers {alive} outlived their parent"
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"        # a zombie has ended
+    except FileNotFoundError:
+        return False

@@ -20,8 +20,10 @@ the parent records it in the :class:`~sfpnet_jax.data.base.SkipLog` given as ``s
 from __future__ import annotations
 
 import dataclasses
+import os
 import signal
-import sys
+import threading
+import time
 from typing import Any, Iterator, NamedTuple, Sequence
 
 import grain
@@ -230,21 +232,32 @@ def _ignore_interrupts(*_worker_info) -> None:
     closes the pipeline, which stops the workers cleanly (:func:`_iterate`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    _die_with_parent()
+    _exit_with_parent()
 
 
-def _die_with_parent() -> None:
-    """Linux: the kernel kills this worker when its parent dies (a parent killed with SIGKILL
-    or by the OOM killer cannot stop its workers, which would otherwise run on as orphans).
-    The kernel ties this to the thread that started the worker: iterate a pipeline from a
-    thread that outlives it (the main thread, as every command does)."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
+# How often a worker checks that its parent is alive (:func:`_exit_with_parent`).
+PARENT_POLL_S = 0.5
 
-            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)     # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
+
+def _exit_with_parent() -> None:
+    """End this worker once its parent is gone: a parent killed with SIGKILL or by the OOM
+    killer cannot stop its workers, which would otherwise run on as orphans. A daemon thread
+    checks every :data:`PARENT_POLL_S` that the worker still has its parent (an orphan is
+    re-parented) and exits the process when not.
+
+    Not the kernel's ``PR_SET_PDEATHSIG``: it fires when the *thread* that started the worker
+    ends, and grain starts its workers from a thread of its own that ends when the pipeline is
+    closed, so every close SIGKILLed the workers in the middle of their work, and the shared
+    memory of the batches they were handing over was never unlinked (the "leaked
+    shared_memory objects" at every exit)."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="sfpnet-exit-with-parent", daemon=True).start()
 
 
 def _prefetch(ds, workers: int, config, read_ahead: int | None = None):
