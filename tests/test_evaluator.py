@@ -8,6 +8,7 @@ import pytest
 
 from sfpnet_jax.train import config as train_config
 from sfpnet_jax.train.evaluator import Evaluator
+from sfpnet_jax.train.jit_cache import JitCache
 from sfpnet_jax.train.metrics import confusion_matrix_np
 from sfpnet_jax.train.state import init_variables
 from tests.test_train import tiny_config
@@ -45,7 +46,7 @@ def test_device_confusion_equals_host_confusion_of_per_point_predictions(setup):
 
 def test_eval_step_compiles_once_across_validations(setup):
     cfg, info, mcfg, ds, variables = setup
-    ev = Evaluator(cfg, mcfg)
+    ev = Evaluator(cfg, mcfg, steps=JitCache())       # steps of its own: none traced before
     first = ev.evaluate(variables, ds, max_frames=2)
     other = jax.tree_util.tree_map(lambda x: x * 1.01, variables)     # "after more training"
     ev.evaluate(other, ds, max_frames=2)

@@ -8,7 +8,8 @@ inside the ``shard_map``; the mesh spans every host's devices) and accumulated o
 in a device buffer. The host receives one ``[K, K]`` per evaluation (``[E, K, K]`` for ``E``
 stacked entries); metrics come from :mod:`sfpnet_jax.train.metrics`.
 
-:class:`Evaluator` holds the two jit-compiled steps and a
+:class:`Evaluator` holds the two jit-compiled steps (:class:`EvalSteps`, shared by the evaluators
+of one model config, label set and mesh in a process) and a
 :class:`~sfpnet_jax.sparse.batch.ShapeStabilizer`, so repeated validations during training
 reuse one compiled program. :meth:`Evaluator.predict` is the per-point path (probabilities per
 frame, for writing label files).
@@ -36,44 +37,32 @@ from sfpnet_jax.model.sfpnet import SFPNet, Switches
 from sfpnet_jax.sparse.batch import ShapeStabilizer, SparseBatch
 from sfpnet_jax.sparse.ops import vary_like
 from sfpnet_jax.train.heap import release_free_heap
+from sfpnet_jax.train.jit_cache import SHARED, JitCache
 from sfpnet_jax.train.metrics import confusion_matrix, format_table, segmentation_metrics
 from sfpnet_jax.train.parallel import AXIS, data_shards, entry_spec, fetch, make_mesh, place, shard_batch
 from sfpnet_jax.train.step import CHECK_VMA
 
-__all__ = ["Evaluator", "evaluate", "predict_frames"]
+__all__ = ["EvalSteps", "Evaluator", "evaluate", "predict_frames"]
 
 # The device buffer is int32: flush it to the host (int64) before it could overflow.
 _INT32_MAX = np.iinfo(np.int32).max
 
 
-class Evaluator:
-    """Compiled per-point evaluation of ``model_cfg`` under ``config``'s evaluation pipeline.
+class EvalSteps:
+    """The two jit-compiled evaluation steps of one model config, label set, mesh and vmapping
+    (shared by every :class:`Evaluator` of these through a
+    :class:`~sfpnet_jax.train.jit_cache.JitCache`). ``traces`` counts the traces of the
+    confusion step (one per compiled shape)."""
 
-    ``vmapped``: variables and switches carry a leading entry axis (stacked variants), split
-    over the mesh's ``entries`` axis if it has one; results are per entry. Reuse one instance across validations: its steps are jitted once and its
-    shape stabilizer keeps the padded shapes (hence the compiled programs) stable.
-    """
-
-    def __init__(self, config, model_cfg: SFPNetConfig, mesh=None, *, vmapped: bool = False,
-                 ignore_label: int | None = None):
-        from sfpnet_jax.train.config import dataset_info
-
-        self.config = config
-        self.model_cfg = model_cfg
-        self.mesh = mesh or make_mesh()
-        self.vmapped = vmapped
-        self.num_classes = int(model_cfg.classes)
-        self.ignore_label = int(dataset_info(config).ignore_label if ignore_label is None else ignore_label)
-        self.stabilizer = ShapeStabilizer(self.ignore_label)
-        self.num_traces = 0           # traces of the confusion step (one per compiled shape)
+    def __init__(self, model_cfg: SFPNetConfig, num_classes: int, ignore_label: int, mesh, vmapped: bool):
+        self.num_classes, self.ignore_label = int(num_classes), int(ignore_label)
+        self.mesh, self.vmapped = mesh, bool(vmapped)
+        self.traces = 0
         self._model = SFPNet(model_cfg)
         # stacked entries are split over the mesh's ``entries`` axis (if any), like training
-        self._entry_spec = entry_spec(self.mesh, vmapped)
-        self._confusion_step = self._build_confusion_step()
-        self._probs_step = self._build_probs_step()
-
-    # ------------------------------------------------------------------------------------------
-    # Device code
+        self._entry_spec = entry_spec(mesh, vmapped)
+        self.confusion = self._build_confusion_step()
+        self.probs = self._build_probs_step()
 
     def _vote_sum(self, variables, votes: SparseBatch, switches) -> jax.Array:
         """Per-point class probabilities summed over the votes axis: ``[(E,) P, K]``."""
@@ -101,7 +90,7 @@ class Evaluator:
         k, ignore = self.num_classes, self.ignore_label
 
         def device_step(conf, variables, votes, switches):
-            self.num_traces += 1      # Python side effect: runs once per trace
+            self.traces += 1          # Python side effect: runs once per trace
             votes = jax.tree_util.tree_map(lambda x: x[0], votes)       # this device's [V, ...]
             pred = jnp.argmax(self._vote_sum(variables, votes, switches), -1)
             labels = votes.point_labels[0]                              # equal for every vote
@@ -124,6 +113,41 @@ class Evaluator:
         step = jax.shard_map(device_step, mesh=self.mesh, in_specs=(ent, P(AXIS), ent),
                              out_specs=out, check_vma=CHECK_VMA)
         return jax.jit(step)
+
+
+class Evaluator:
+    """Compiled per-point evaluation of ``model_cfg`` under ``config``'s evaluation pipeline.
+
+    ``vmapped``: variables and switches carry a leading entry axis (stacked variants), split
+    over the mesh's ``entries`` axis if it has one; results are per entry. Reuse one instance
+    across validations: its shape stabilizer keeps the padded shapes (hence the compiled
+    programs) stable. The jitted steps come from ``steps`` (default
+    :data:`~sfpnet_jax.train.jit_cache.SHARED`), so evaluators of the same model config, label
+    set, mesh and vmapping share them (and their compiled programs).
+    """
+
+    def __init__(self, config, model_cfg: SFPNetConfig, mesh=None, *, vmapped: bool = False,
+                 ignore_label: int | None = None, steps: JitCache | None = None):
+        from sfpnet_jax.train.config import dataset_info
+
+        self.config = config
+        self.model_cfg = model_cfg
+        self.mesh = mesh or make_mesh()
+        self.vmapped = vmapped
+        self.num_classes = int(model_cfg.classes)
+        self.ignore_label = int(dataset_info(config).ignore_label if ignore_label is None else ignore_label)
+        self.stabilizer = ShapeStabilizer(self.ignore_label)
+        key = ("eval_steps", model_cfg, self.num_classes, self.ignore_label, self.mesh, bool(vmapped))
+        self._steps = (SHARED if steps is None else steps).get_or_build(
+            key, lambda: EvalSteps(model_cfg, self.num_classes, self.ignore_label, self.mesh, vmapped))
+        self._confusion_step = self._steps.confusion
+        self._probs_step = self._steps.probs
+
+    @property
+    def num_traces(self) -> int:
+        """Traces of the confusion step (one per compiled shape; counted over every evaluator
+        that shares it)."""
+        return self._steps.traces
 
     # ------------------------------------------------------------------------------------------
     # Host side

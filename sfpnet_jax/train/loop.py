@@ -39,15 +39,17 @@ from sfpnet_jax.train import config as config_lib
 from sfpnet_jax.train.checkpoint import CheckpointManager, abstract_like
 from sfpnet_jax.train.evaluator import Evaluator
 from sfpnet_jax.train.heap import release_free_heap
+from sfpnet_jax.train.jit_cache import SHARED, JitCache
 from sfpnet_jax.train.log_utils import ProgressBar, create_default_writer
 from sfpnet_jax.train.losses import frequency_class_weights, label_counts
+from sfpnet_jax.train.optim import make_optimizer
 from sfpnet_jax.train.parallel import (agree_shapes, entry_spec, fetch, make_mesh, place, process_shard,
                                        shard_batch)
 from sfpnet_jax.train.state import TrainState, create_train_state
 from sfpnet_jax.train.step import create_model, make_train_step
 from sfpnet_jax.train.variants import Entry, create_stacked_state, stacked_switches
 
-__all__ = ["NonFiniteLoss", "StepCache", "TrainResult", "train_and_evaluate", "class_counts",
+__all__ = ["NonFiniteLoss", "StepCache", "train_step_of", "TrainResult", "train_and_evaluate", "class_counts",
            "with_cached_frequency_weights"]
 
 CLASS_COUNTS_FILE = "class_counts.json"
@@ -57,25 +59,38 @@ class NonFiniteLoss(RuntimeError):
     """Training produced a NaN/inf loss or gradient."""
 
 
-class StepCache:
-    """Compiled train steps reused across runs with the same model, optimizer length, loss and
-    vmapping (jit caches per function object; rebuilding the step would recompile)."""
+def train_step_of(cache: JitCache, config, model_cfg, num_steps: int, mesh, ignore_label: int,
+                  vmapped: bool = True, loss_cfg=None):
+    """``(optimizer, schedule, train_step)`` from ``cache``, built on a miss. The key is
+    everything the step's trace reads (with :func:`~sfpnet_jax.train.jit_cache.trace_environment`):
+    the model, the optimizer config and its schedule's length, the loss (``loss_cfg``, default
+    ``config.loss``), the ignored label, the mesh and the vmapping."""
+    loss_cfg = config.loss if loss_cfg is None else loss_cfg
+    opt_cfg = config_lib.optimizer_config(config, num_steps)
+    key = ("train_step", model_cfg, bool(vmapped), mesh, int(ignore_label),
+           config_lib.config_to_json(opt_cfg), config_lib.config_to_json(loss_cfg))
 
-    def __init__(self):
-        self._steps: dict = {}
+    def build():
+        optimizer, schedule = make_optimizer(opt_cfg)          # from exactly what the key holds
+        step = make_train_step(create_model(model_cfg), optimizer, schedule, loss_cfg, int(ignore_label),
+                               mesh, vmapped=vmapped)
+        return optimizer, schedule, step
+
+    return cache.get_or_build(key, build)
+
+
+class StepCache(JitCache):
+    """A cache of one's own for the steps of several runs (:func:`train_and_evaluate`'s
+    ``steps``): it keeps every train and evaluation step it built. Without one, the runs of a
+    process share :data:`~sfpnet_jax.train.jit_cache.SHARED`."""
+
+    def __init__(self, maxsize: int | None = None):
+        super().__init__(maxsize)
 
     def get(self, config, model_cfg, num_steps: int, mesh, ignore_label: int, vmapped: bool = True,
             loss_cfg=None):
-        """``(optimizer, schedule, train_step)``; ``loss_cfg`` defaults to ``config.loss``."""
-        loss_cfg = config.loss if loss_cfg is None else loss_cfg
-        key = (model_cfg, int(num_steps), vmapped, tuple(mesh.devices.flat), tuple(mesh.shape.items()),
-               config_lib.config_to_json(config.optimizer), config_lib.config_to_json(loss_cfg))
-        if key not in self._steps:
-            optimizer, schedule = config_lib.make_optimizer_for(config, num_steps)
-            step = make_train_step(create_model(model_cfg), optimizer, schedule, loss_cfg, ignore_label,
-                                   mesh, vmapped=vmapped)
-            self._steps[key] = (optimizer, schedule, step)
-        return self._steps[key]
+        """``(optimizer, schedule, train_step)`` (:func:`train_step_of`)."""
+        return train_step_of(self, config, model_cfg, num_steps, mesh, ignore_label, vmapped, loss_cfg)
 
 
 @dataclasses.dataclass
@@ -158,14 +173,17 @@ def with_cached_frequency_weights(loss_cfg, dataset, workdir: str | pathlib.Path
 def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence[Entry] | None = None,
                        num_devices: int | None = None, mesh=None, stop_after: int | None = None,
                        quiet: bool = False, validate: bool = True, checkpoint: bool = True,
-                       steps: StepCache | None = None, stabilizer: ShapeStabilizer | None = None
+                       steps: JitCache | None = None, stabilizer: ShapeStabilizer | None = None
                        ) -> TrainResult:
     """Train (resuming from the latest checkpoint in ``workdir``), validate and checkpoint.
 
     ``entries``: train these variants x seeds as one stacked state (``None``: one model from
     ``config.seed``). ``validate``: run the val split every ``eval_every_epochs`` epochs and at
     the end. ``stop_after``: stop after this many steps of this call (tests, benchmarks).
-    ``steps``/``stabilizer``: share compiled steps / padded shapes between runs.
+    ``steps``/``stabilizer``: share compiled steps / padded shapes between runs (``steps``, a
+    :class:`~sfpnet_jax.train.jit_cache.JitCache`, holds the train and evaluation steps; by
+    default :data:`~sfpnet_jax.train.jit_cache.SHARED`: a later call whose steps trace the same
+    reuses them).
 
     Bad frames (``config.dataset_kwargs.on_bad_frame='skip'``) are left out of their batch and
     of validation; the result's ``skipped_frames`` lists them (the worker processes report them
@@ -191,9 +209,9 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
 
     # The step and the initial state.
     loss_cfg = with_cached_frequency_weights(config.loss, train_ds, workdir, skips)
-    steps = steps or StepCache()
-    optimizer, _, train_step = steps.get(config, model_cfg, num_steps, mesh, info.ignore_label,
-                                         vmapped=stacked, loss_cfg=loss_cfg)
+    steps = SHARED if steps is None else steps
+    optimizer, _, train_step = train_step_of(steps, config, model_cfg, num_steps, mesh, info.ignore_label,
+                                             vmapped=stacked, loss_cfg=loss_cfg)
     if stacked:
         names = [e.name for e in entries]
         state = create_stacked_state(model_cfg, optimizer, [int(config.seed) + e.seed for e in entries])
@@ -232,7 +250,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     state = place(state, mesh, stacked)
     switches = place(switches, mesh, stacked)
     rng = jax.random.PRNGKey(int(config.seed) + 1)
-    evaluator = Evaluator(config, model_cfg, mesh, vmapped=stacked) if val_ds is not None else None
+    evaluator = Evaluator(config, model_cfg, mesh, vmapped=stacked, steps=steps) if val_ds is not None else None
 
     # The loop.
     stabilize = stabilizer or ShapeStabilizer(info.ignore_label)
