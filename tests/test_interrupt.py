@@ -11,6 +11,8 @@ import time
 
 import pytest
 
+from tests.conftest import shared_dir
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -69,10 +71,20 @@ def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
         assert "leaked" not in done.stderr, done.stderr[-3000:]
 
 
-def test_normal_exit_leaves_no_shared_memory(tmp_path):
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """tests/test_train.py's ``full_run`` (the same session folder: built once per session)."""
+    from tests import test_train
+
+    data = str(shared_dir(tmp_path_factory, "synthetic_cache", lambda p: p.mkdir()))
+    return shared_dir(tmp_path_factory, "full_run", lambda p: test_train.build_full_run(data, p))
+
+
+def test_normal_exit_leaves_no_shared_memory(full_run, tmp_path):
     """A short run with worker processes (training and validation) exits with nothing left to
-    Python's resource tracker, and its checkpoint restores. The settings are those of
-    tests/test_train.py's runs (same programs: the compilation cache has them)."""
+    Python's resource tracker, and its checkpoint restores. It is tests/test_train.py's run
+    (``full_run``) with workers, at the tests' matmul precision: the same programs, which the
+    compilation cache has once ``full_run`` is built."""
     from experiments import common
 
     workdir = tmp_path / "run"
@@ -82,13 +94,15 @@ def test_normal_exit_leaves_no_shared_memory(tmp_path):
             "log_every_steps": 1, "eval_every_epochs": 100, "eval_max_frames": 1, "shape_warmup_batches": 2}
     cmd = [sys.executable, "-m", "experiments.train", f"--workdir={workdir}"] + [
         f"--config.{k}={v}" for k, v in over.items()]
-    env = dict(os.environ, SFPNET_JAX_CACHE_DIR=str(tmp_path / "cache"))
+    env = dict(os.environ, SFPNET_JAX_CACHE_DIR=str(tmp_path / "cache"), JAX_DEFAULT_MATMUL_PRECISION="highest")
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "final val mIoU" in done.stdout                   # it validated (with workers too)
     assert "leaked" not in done.stderr, done.stderr[-3000:]
     assert "Traceback" not in done.stderr, done.stderr[-3000:]
     common.load_variables(workdir=str(workdir))
+    steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == sorted(int(p.name) for p in (full_run / "checkpoints").iterdir() if p.name.isdigit())
 
 
 ORPHAN_SCRIPT = r"""

@@ -54,11 +54,16 @@ def cache(tmp_path_factory):
     return str(shared_dir(tmp_path_factory, "synthetic_cache", lambda p: p.mkdir()))
 
 
+def build_full_run(cache: str, path: pathlib.Path) -> None:
+    """The uninterrupted 4-step run of ``full_run`` (tests/test_interrupt.py runs it again as a
+    command with worker processes)."""
+    loop.train_and_evaluate(tiny_config(cache), path, quiet=True)
+
+
 @pytest.fixture(scope="module")
 def full_run(cache, tmp_path_factory):
     """An uninterrupted 4-step run (built once per session; the tests only read it)."""
-    return shared_dir(tmp_path_factory, "full_run",
-                      lambda p: loop.train_and_evaluate(tiny_config(cache), p, quiet=True))
+    return shared_dir(tmp_path_factory, "full_run", lambda p: build_full_run(cache, p))
 
 
 def test_resume_continues_exactly(cache, full_run, tmp_path):
