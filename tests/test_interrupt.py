@@ -80,6 +80,7 @@ def full_run(tmp_path_factory):
     return shared_dir(tmp_path_factory, "full_run", lambda p: test_train.build_full_run(data, p))
 
 
+@pytest.mark.slow      # a training command in a subprocess (~60 s); CI runs it with the slow tests
 def test_normal_exit_leaves_no_shared_memory(full_run, tmp_path):
     """A short run with worker processes (training and validation) exits with nothing left to
     Python's resource tracker, and its checkpoint restores. It is tests/test_train.py's run

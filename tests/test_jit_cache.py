@@ -28,6 +28,7 @@ def _leaves(result):
                                                               result.state.opt_state))]
 
 
+@pytest.mark.slow      # two short training runs (~50 s on 2 cores); CI runs it with the slow tests
 def test_reused_steps_give_bit_identical_runs(data_cache, tmp_path):
     """The first run builds its steps (as every run did before the cache), the second reuses
     them: the same states, losses and validation, bit for bit. The settings are those of
