@@ -68,11 +68,14 @@ def parse_args(argv: list[str] | None):
 
 
 def enable_compilation_cache(path: str | None = None) -> None:
-    """Persist XLA executables across runs (a resumed or repeated run skips compilation)."""
+    """Persist XLA executables across runs (a resumed or repeated run skips compilation), in
+    ``$SFPNET_JAX_XLA_CACHE``, else ``xla/`` under the cache root the data caches use
+    (``$SFPNET_JAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/sfpnet_jax``, else ``~/.cache/sfpnet_jax``)."""
     import os
 
-    path = path or os.environ.get("SFPNET_JAX_XLA_CACHE",
-                                  os.path.join(os.path.expanduser("~"), ".cache", "sfpnet_jax", "xla"))
+    from sfpnet_jax.data.synthetic import cache_root
+
+    path = path or os.environ.get("SFPNET_JAX_XLA_CACHE", os.path.join(cache_root(), "xla"))
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
