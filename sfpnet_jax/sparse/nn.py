@@ -67,7 +67,9 @@ def _init_output(rows: int, features: int, dtype) -> Array:
 
 class SubMConv3d(nn.Module):
     """Submanifold convolution of kernel ``spec`` on one level; kernel ``[K, C_in, C_out]``
-    (C-order kernel index), optional bias. A 1x1x1 kernel is a plain matmul (no rulebook)."""
+    (C-order kernel index), optional bias. A 1x1x1 kernel is a plain matmul (no rulebook).
+    While ``Module.init`` runs, this and the stride-2 convolutions return zeros of their
+    output's shape (:func:`_init_output`): outputs come from ``apply``."""
 
     features: int
     spec: KernelSpec
