@@ -264,10 +264,11 @@ def recompute_in_backward(fun, args: tuple, offset_argnum: int = 0):
                     if jnp.issubdtype(c.dtype, jnp.inexact) and c.size]
         # the largest cotangent is the output's (others may be instantiated zeros, which XLA
         # would fold)
-        anchor = max(g_leaves, key=lambda c: c.size)
         xs = list(xs)
-        for i in offset_leaves:
-            xs[i] = xs[i] + zero_after(anchor, xs[i].dtype)
+        if g_leaves:
+            anchor = max(g_leaves, key=lambda c: c.size)
+            for i in offset_leaves:
+                xs[i] = xs[i] + zero_after(anchor, xs[i].dtype)
         _, vjp = jax.vjp(converted, *xs)
         return vjp(g)
 
