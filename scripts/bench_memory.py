@@ -47,6 +47,8 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
+from harness.rss import reset_hwm, vm_bytes  # noqa: E402  (scripts/ is on the path now)
+
 # Simulated spinning lidar (beams, azimuth steps) per nominal frame size at 0.05 m voxels
 # (measured: 32,541 / 74,568 / ~115k voxels for seed 0).
 SIZES = {"30k": (32, 1500), "75k": (64, 1900), "115k": (96, 2150)}
@@ -94,26 +96,6 @@ def parse_choices(text: str, allowed: tuple[str, ...], flag: str) -> list[str]:
     if bad or not vals:
         raise BenchArgumentError(f"{flag}: {', '.join(bad) or 'nothing'} not in {', '.join(allowed)}")
     return vals
-
-
-def _vm(field: str) -> int | None:
-    """A ``/proc/self/status`` field in bytes (VmHWM, VmRSS), None where there is none."""
-    try:
-        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
-def _reset_hwm() -> bool:
-    """Reset the process's peak RSS (VmHWM) to its current RSS (Linux ``clear_refs`` 5)."""
-    try:
-        pathlib.Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
 
 
 def _nbytes(tree) -> int:
@@ -209,8 +191,8 @@ def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str
         out[f"{name}_bytes"] = int(getattr(ma, f"{name}_size_in_bytes"))
     out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] - out["alias_bytes"] + out["temp_bytes"]
     out["temp_bytes_per_voxel"] = out["temp_bytes"] / max(out["voxels"], 1)
-    out["rss_hwm_after_compile_bytes"] = _vm("VmHWM")
-    out["rss_after_compile_untrimmed_bytes"] = _vm("VmRSS")
+    out["rss_hwm_after_compile_bytes"] = vm_bytes("VmHWM")
+    out["rss_after_compile_untrimmed_bytes"] = vm_bytes("VmRSS")
     release_free_heap()                  # as the training loop does after a compile
     if run_steps > 0:
         out.update(_run(compiled, args, run_steps))
@@ -224,7 +206,7 @@ def _run(compiled, args, steps: int) -> dict:
     import jax
     import numpy as np
 
-    res = {"rss_after_compile_bytes": _vm("VmRSS"), "hwm_reset": _reset_hwm()}
+    res = {"rss_after_compile_bytes": vm_bytes("VmRSS"), "hwm_reset": reset_hwm()}
     state, rest = args[0], args[1:]
     times = []
     for i in range(steps + 1):
@@ -234,12 +216,12 @@ def _run(compiled, args, steps: int) -> dict:
         if i:
             times.append(time.perf_counter() - t0)
         else:   # the first step's peak apart: its state was host memory, not donatable
-            res["rss_first_step_hwm_bytes"] = _vm("VmHWM")
-            _reset_hwm()
+            res["rss_first_step_hwm_bytes"] = vm_bytes("VmHWM")
+            reset_hwm()
     res["step_s_median"] = float(np.median(times)) if times else None
     res["step_s_all"] = times
     res["loss"] = float(np.asarray(m["loss"]))
-    res["rss_steady_hwm_bytes"] = _vm("VmHWM")
+    res["rss_steady_hwm_bytes"] = vm_bytes("VmHWM")
     stats = jax.local_devices()[0].memory_stats() or {}
     res["device_peak_bytes"] = stats.get("peak_bytes_in_use")
     return res

@@ -14,7 +14,7 @@ from sfpnet_jax.train.evaluator import Evaluator
 from sfpnet_jax.train.jit_cache import JitCache
 from sfpnet_jax.train.parallel import make_mesh
 from tests.conftest import shared_dir
-from tests.test_train import tiny_config
+from tests.test_train import set_fields, tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -57,14 +57,7 @@ def _step_of(jc, cfg, num_steps=4, mesh=None, ignore_label=255, vmapped=False, l
 
 
 def _changed(cfg, **over):
-    c = copy.deepcopy(cfg)
-    for k, v in over.items():
-        node = c
-        *path, leaf = k.split(".")
-        for p in path:
-            node = node[p]
-        node[leaf] = v
-    return c
+    return set_fields(copy.deepcopy(cfg), **over)
 
 
 def test_a_config_that_traces_differently_builds_its_own_step(tmp_path, monkeypatch):

@@ -38,6 +38,11 @@ def tiny_config(tmp_cache: str, **over):
     c.eval_every_epochs = 100
     c.eval_max_frames = 1
     c.shape_warmup_batches = 2
+    return set_fields(c, **over)
+
+
+def set_fields(c, **over):
+    """``c`` with dotted fields set (``**{"optimizer.lr": 1e-4}``), in place."""
     for k, v in over.items():
         node = c
         *path, leaf = k.split(".")

@@ -18,6 +18,7 @@ import time
 
 from harness.frames import first_device, paper_frame_batch
 from harness.rounds import serve_rounds
+from harness.rss import reset_hwm, vm_bytes
 
 
 def patch_spconv_cpu_stream() -> None:
@@ -112,26 +113,6 @@ def build_semantic(backbone, mc):
         unet_layers=list(mc.unet_layers))
 
 
-def _vm_bytes(field: str) -> int | None:
-    """A ``/proc/self/status`` field (VmHWM, VmRSS) in bytes; None where there is none."""
-    try:
-        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
-def _reset_hwm() -> bool:
-    """Reset the process's VmHWM to its current RSS (Linux ``clear_refs`` 5)."""
-    try:
-        pathlib.Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
-
-
 def official_bench(official_dir: str, steps: int, voxel_size: float, threads: int,
                    serve: bool = False, lidar=None) -> dict:
     """Runs inside a subprocess: the authors' ``Semantic`` network, paper configuration, one
@@ -178,13 +159,13 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
         opt.step()
         return loss.item()
 
-    rss_before_first = _vm_bytes("VmRSS")
+    rss_before_first = vm_bytes("VmRSS")
     t0 = time.perf_counter()
     loss = step()
     first = time.perf_counter() - t0
     total_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    first_hwm = _vm_bytes("VmHWM")
-    hwm_reset = _reset_hwm()
+    first_hwm = vm_bytes("VmHWM")
+    hwm_reset = reset_hwm()
 
     def run_steps(k: int) -> list[float]:
         nonlocal loss
@@ -197,7 +178,7 @@ def official_bench(official_dir: str, steps: int, voxel_size: float, threads: in
 
     rounds = serve_rounds(run_steps, steps) if serve else [run_steps(steps)]
     times = [t for r in rounds for t in r]
-    steady_hwm = _vm_bytes("VmHWM") if hwm_reset else None
+    steady_hwm = vm_bytes("VmHWM") if hwm_reset else None
     return {"config": "official", "torch_threads": threads, "torch": torch.__version__,
             "spconv": __import__("spconv").__version__, "voxels_per_frame": float(n),
             "params": sum(p.numel() for p in net.parameters()), "first_step_s": first,
