@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import os
 import platform
-import signal
 import sys
 from typing import Any, Callable, Mapping, Sequence, TextIO
 
@@ -207,8 +206,7 @@ def app_run(main: Callable[[list[str]], int | None]) -> None:
         # complete checkpoint stays; a save in flight never replaces it half-written)
         # a KeyboardInterrupt raised inside a GC callback is dropped by Python: the handler
         # remembers the signal and the loops re-raise it at the next batch (sfpnet_jax.interrupt)
-        signal.signal(signal.SIGTERM, interrupt.handler)
-        signal.signal(signal.SIGINT, interrupt.handler)
+        interrupt.install()
         try:
             return run(lambda: main(argv[1:]))
         except KeyboardInterrupt:

@@ -46,6 +46,34 @@ def _interrupt(cmd: list[str], sig: signal.Signals, whole_group: bool, workdir: 
     return subprocess.CompletedProcess(cmd, p.returncode, out, err)
 
 
+def test_a_dropped_interrupt_is_silent_and_raised_again():
+    """The interrupt that Python drops inside a ``__del__`` (as in JAX's GC callback, seen in CI)
+    prints nothing and is raised again by ``check``; other dropped exceptions still print."""
+    script = """
+import signal
+from sfpnet_jax import interrupt
+interrupt.install()
+class Dropped:
+    def __del__(self):
+        interrupt.handler(signal.SIGTERM, None)
+class Other:
+    def __del__(self):
+        raise ValueError("another unraisable error")
+x = Dropped(); del x
+try:
+    interrupt.check()
+except KeyboardInterrupt as e:
+    print("raised again:", e)
+y = Other(); del y
+"""
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "raised again: signal 15" in done.stdout
+    assert "signal 15" not in done.stderr and done.stderr.count("Exception ignored") == 1, done.stderr
+    assert "ValueError: another unraisable error" in done.stderr
+
+
 @pytest.mark.slow
 def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
     from experiments import common
