@@ -236,6 +236,7 @@ def test_weights_are_arguments_stored_once(exported):
         assert b["bytes"] < meta["weights"]["bytes"]
 
 
+@pytest.mark.slow      # compiles and serializes the executables of every bucket (~25 s)
 def test_saved_executables_load_in_the_background_and_equal_the_program(exported, tmp_path):
     out, seg = exported[0], exported[3]
     copy = tmp_path / "exp"

@@ -48,6 +48,7 @@ def _run(compiled, batch, variables):
     return l, stats, g
 
 
+@pytest.mark.slow      # compiles the gradient for every remat choice (~30 s)
 def test_remat_gives_the_same_loss_grads_and_stats(setup):
     batch, variables, r = setup
     assert SMALL.remat == "none" and SMALL.drop_path_rate > 0

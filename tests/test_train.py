@@ -153,6 +153,7 @@ print("RESULT" + json.dumps(out))
 """
 
 
+@pytest.mark.slow      # a 2-device subprocess compiling the step twice (~70 s on 2 cores); CI runs it with the slow tests
 def test_two_devices_equal_one_device(cache):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     code = MULTI_DEVICE_SCRIPT.format(repo=str(REPO), cache=cache)
@@ -257,6 +258,7 @@ def test_evaluate_command_writes_json(full_run, tmp_path):
     assert d["oa"] == pytest.approx(np.trace(conf) / conf.sum())
 
 
+@pytest.mark.slow      # a whole (tiny) training command with validation (~80 s); CI runs it with the slow tests
 def test_train_command_on_semantickitti_layout(tmp_path):
     """The command line end to end on a non-synthetic config: SemanticKITTI-layout files
     (written by the simulator), its config's point range and voxel cap, CLI overrides."""

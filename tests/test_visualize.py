@@ -153,6 +153,7 @@ def test_predictions_pngs(env, tmp_path):
     _check_png(viz.save_figure(fig, tmp_path / "dist.png"), (500, 260))
 
 
+@pytest.mark.slow      # every figure through the command (~20 s); the figures' own tests stay quick
 def test_cli_all(env, tmp_path):
     from experiments import visualize
 
