@@ -129,7 +129,10 @@ def _constant_outputs(fn, *args) -> list | None:
         eqn = made_by.get(v)
         if eqn is None or eqn.primitive.name != "broadcast_in_dim" or not isinstance(eqn.invars[0], jex_core.Literal):
             return None
-        out.append(np.full(v.aval.shape, eqn.invars[0].val, v.aval.dtype))
+        value = eqn.invars[0].val
+        # zeros (AdamW's moments: two copies of the parameters) from calloc'd pages, which
+        # the device copy reads without this process ever writing them
+        out.append(np.zeros(v.aval.shape, v.aval.dtype) if value == 0 and not np.signbit(value) else np.full(v.aval.shape, value, v.aval.dtype))
     return out
 
 
