@@ -196,12 +196,16 @@ def shard_entries(tree: Any, mesh: Mesh) -> Any:
 
 def place(tree: Any, mesh: Mesh, stacked: bool) -> Any:
     """A state-like pytree on the mesh as the steps take it (:func:`shard_entries` for a stack,
-    :func:`replicate` otherwise); device arrays already laid out that way are kept as they are."""
+    :func:`replicate` otherwise); device arrays already laid out that way keep their buffers."""
     target = NamedSharding(mesh, entry_spec(mesh, stacked))
     leaves = jax.tree_util.tree_leaves(tree)
     if leaves and all(isinstance(x, jax.Array) and x.sharding.is_equivalent_to(target, x.ndim)
                       for x in leaves):
-        return tree
+        # Relabelled as the mesh's sharding (the same buffers, no copy): an equivalent
+        # SingleDeviceSharding array has another type than the step's outputs, so the step
+        # would compile once for the first call and again for every later one.
+        return jax.tree_util.tree_map(
+            lambda x: x if x.sharding == target else jax.device_put(x, target), tree)
     tree = fetch(tree)
     return shard_entries(tree, mesh) if stacked else replicate(tree, mesh)
 
