@@ -38,7 +38,9 @@ def plot_default_run(out: dict, path: str) -> None:
     ax2 = ax.twinx()
     ax2.plot([t / 60 for t, _, _ in val], [100 * v for _, _, v in val], "o-", color="tab:red")
     ax2.set_ylabel("val mIoU (%)", color="tab:red")
-    ax2.axhline(50, color="tab:red", ls=":", lw=0.8)
+    target = out.get("target_miou")
+    if target is not None:                # the run's mIoU target, dotted
+        ax2.axhline(100 * target, color="tab:red", ls=":", lw=0.8)
     ax.set_title(f"python -m experiments.train: {wall / 60:.1f} min, val mIoU {100 * (miou or 0):.1f}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

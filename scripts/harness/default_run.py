@@ -1,7 +1,7 @@
 """The default training run end to end (``bench_train.py --default-run``): ``python -m
 experiments.train`` as a newcomer runs it, its final checkpoint evaluated, and the result
-against the target kept here, not in a unit test (at most 15 minutes on a 2-core CPU, val mIoU
-at least 0.5, every class above 0)."""
+against the target kept here, not in a unit test (:data:`TARGET_S`, :data:`TARGET_MIOU`, every
+class above 0)."""
 
 from __future__ import annotations
 
