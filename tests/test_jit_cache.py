@@ -121,3 +121,16 @@ def test_cache_keeps_the_most_recently_used():
     get("y")
     assert built == ["x", "y", "z", "y"]
     assert jit_cache.SHARED.maxsize == jit_cache.DEFAULT_MAXSIZE
+
+
+def test_a_run_compiles_its_train_step_once(data_cache, tmp_path):
+    """The step takes the state as its own outputs hold it: the first call's state (made on one
+    device) is relabelled with the mesh's sharding, so the second call does not compile the step
+    again (it did: 30-40 s of every run's start)."""
+    cfg = tiny_config(data_cache)
+    jc = JitCache()
+    run = loop.train_and_evaluate(cfg, tmp_path / "once", quiet=True, checkpoint=False, validate=False, steps=jc)
+    (train_step,) = [v[2] for k, v in jc._entries.items() if "train_step" in str(k)]
+    # one compilation per padded shape (this config's short read-ahead lets the shapes grow once)
+    assert run.steps == 4 and run.compiled_shapes >= 1
+    assert train_step._cache_size() == run.compiled_shapes
