@@ -203,7 +203,7 @@ def place(tree: Any, mesh: Mesh, stacked: bool) -> Any:
                       for x in leaves):
         # Relabelled as the mesh's sharding (the same buffers, no copy): an equivalent
         # SingleDeviceSharding array has another type than the step's outputs, so the step
-        # would compile once for the first call and again for every later one.
+        # would compile a second time at its second call.
         return jax.tree_util.tree_map(
             lambda x: x if x.sharding == target else jax.device_put(x, target), tree)
     tree = fetch(tree)

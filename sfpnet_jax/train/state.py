@@ -132,7 +132,8 @@ def _constant_outputs(fn, *args) -> list | None:
         value = eqn.invars[0].val
         # zeros (AdamW's moments: two copies of the parameters) from calloc'd pages, which
         # the device copy reads without this process ever writing them
-        out.append(np.zeros(v.aval.shape, v.aval.dtype) if value == 0 and not np.signbit(value) else np.full(v.aval.shape, value, v.aval.dtype))
+        zero = value == 0 and not np.signbit(value)
+        out.append(np.zeros(v.aval.shape, v.aval.dtype) if zero else np.full(v.aval.shape, value, v.aval.dtype))
     return out
 
 
