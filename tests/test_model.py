@@ -215,3 +215,22 @@ def test_train_mode_statistics_ignore_padding_and_drop_path_is_per_voxel(small_s
     assert any(not np.allclose(before[k], after[k]) for k in before)
     out3, _ = train_apply(variables, batch, jax.random.PRNGKey(4))
     assert not np.allclose(np.asarray(out1)[valid], np.asarray(out3)[valid])
+
+
+def test_input_scale_multiplies_the_point_features_only(small_setup):
+    """``input_scale`` (our addition, off in the authors' network) equals feeding the scaled
+    features to the model without it: same parameters, and the positional embedding still
+    comes from the unscaled positions."""
+    _, batch, variables = small_setup
+    scale = (0.1, 0.5, 2.0)
+    scaled_cfg = SMALL.replace(input_scale=scale)
+    assert SFPNetConfig.from_official(dataclasses.asdict(scaled_cfg)).input_scale == scale   # meta.json round trip
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_array_equal(a.shape, b.shape),
+                           init(scaled_cfg, 0), init(SMALL, 0))
+    got = apply(scaled_cfg, variables, batch)
+    pre = batch.replace(feats=batch.feats * jnp.asarray(scale, jnp.float32), xyz=batch.positions)
+    want = apply(SMALL, variables, pre)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
+    assert not np.allclose(np.asarray(got), np.asarray(apply(SMALL, variables, batch)), atol=1e-3)
+    with pytest.raises(Exception, match="input_scale has 2 factors, the input has input_c=3"):
+        SMALL.replace(input_scale=(1.0, 2.0))

@@ -20,7 +20,10 @@ def model_config(**overrides) -> ml_collections.ConfigDict:
         unet_layers=(1, 2, 3, 4, 5), drop_path_rate=0.3, global_pool=True,
         # Our deviation, off as in the authors' network (whose focal_r/th/h[1:] only set a
         # padding, so their dilation is always 1): True makes those entries real dilations.
-        focal_dilation=False))
+        focal_dilation=False,
+        # Our addition, empty (off) as in the authors' network: per-channel factors of the
+        # point features before the input convolution (SFPNetConfig.input_scale).
+        input_scale=()))
     m.update(overrides)
     return m
 

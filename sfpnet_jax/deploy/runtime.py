@@ -224,9 +224,9 @@ class Segmenter:
 
         Where ``DIR/aot`` holds a bucket's executable compiled for this kind of machine
         (:meth:`warmup` with ``save=True``, run by the export's ``--precompile``), a background
-        thread loads it during ``load`` and the first frames: no lowering, no cache lookup (the
-        start-up cost of the program path). One that does not load falls back to the program
-        with a warning."""
+        thread loads it while ``load`` reads the weights and during the first frame's host
+        work: no lowering, no cache lookup (the start-up cost of the program path). One that
+        does not load falls back to the program with a warning."""
         t0 = time.perf_counter()
         root = pathlib.Path(path)
         meta = _read_meta(root)
@@ -242,8 +242,7 @@ class Segmenter:
             raise ExportError(f"backend must be 'jax' or 'onnxruntime', got {backend!r}")
         _use_compile_cache(root, compile_cache)
         backend = jax.default_backend()
-        weights = _read_weights(root, meta)
-        programs, shas = {}, {}
+        programs, shas, files = {}, {}, {}
         for entry in meta["buckets"]:
             file = root / str(entry.get("file", ""))
             if not file.is_file():
@@ -261,16 +260,31 @@ class Segmenter:
             if backend not in plats:
                 raise ExportError(f"{file}: exported for {', '.join(plats)}, this process runs "
                                   f"on {backend}")
-            typed = _match_weights(file, exp, weights)
             programs[str(entry["name"])] = exp
             shas[str(entry["name"])] = hashlib.sha256(data).hexdigest()
+            files[str(entry["name"])] = file
         if not programs:
             raise ExportError(f"{root / META_FILE}: lists no buckets")
-        seg = cls(root, meta, programs, weights=jax.device_put(typed) if weights else ())
+        seg = cls(root, meta, programs)
         seg._program_sha = shas
+        # the saved executable loads on its thread while the weights are read and copied
         seg._start_aot_loads()
+        try:
+            weights = _read_weights(root, meta)
+            for name, exp in programs.items():         # every program takes the same weights
+                typed = _match_weights(files[name], exp, weights)
+        except BaseException:
+            seg.close()
+            raise
+        seg._weights = tuple(jax.device_put(typed)) if weights else ()
         seg.load_seconds = time.perf_counter() - t0
         return seg
+
+    def close(self) -> None:
+        """Stop loading saved executables that no frame asked for yet (the thread finishes the
+        one it is reading)."""
+        if self._loader is not None:
+            self._loader.shutdown(wait=False, cancel_futures=True)
 
     def _start_aot_loads(self) -> None:
         """Load the saved executable of the smallest bucket (that of most frames) on a

@@ -44,6 +44,11 @@ class SFPNetConfig:
       the branch per voxel (row of the ``[N, C]`` feature matrix), as the authors' code does.
     global_pool: whether SFPM adds the per-frame global context (architecture; see also the
       ablation switches, which turn it off as data).
+    input_scale: **our addition, empty (off) as in the authors' network**: per-channel factors
+      (``input_c`` of them) applied to the point features before the input convolution, so that
+      channels of very different ranges (xyz in metres, intensity in [0, 1]) start on one scale
+      (the positional embedding is computed from the unscaled positions). A constant of the
+      model, exported with it.
     """
 
     input_c: int = 3
@@ -63,6 +68,7 @@ class SFPNetConfig:
     bn_eps: float = 1e-4
     bn_momentum: float = 0.1
     ln_eps: float = 1e-5
+    input_scale: tuple[float, ...] = ()
     # Runtime, not architecture: mesh axis over which BatchNorm reduces its statistics in
     # data-parallel training under shard_map (None: single program).
     bn_axis_name: str | None = None
@@ -92,6 +98,11 @@ class SFPNetConfig:
                 or self.conv_chunk_bytes <= 0):
             raise UserInputError("model config conv_chunk_bytes must be a positive integer, got "
                                  f"{self.conv_chunk_bytes!r}")
+        scale = tuple(float(x) for x in self.input_scale)
+        if scale and len(scale) != self.input_c:
+            raise UserInputError(f"model config input_scale has {len(scale)} factors, the input has "
+                                 f"input_c={self.input_c} channels")
+        object.__setattr__(self, "input_scale", scale)
         n = len(self.layers)
         for name in ("focal_r", "focal_th", "focal_h"):
             spec = _per_level(getattr(self, name), n)

@@ -333,6 +333,8 @@ class SFPNet(nn.Module):
         if feats.shape[-1] != c.input_c:
             raise ValueError(f"SFPNet: batch has {feats.shape[-1]} feature channels, config "
                              f"input_c={c.input_c}")
+        if c.input_scale:
+            feats = feats * jnp.asarray(c.input_scale, feats.dtype)
         x = jnp.concatenate([feats, positional_embedding(batch.positions)], axis=-1)
         x = x.astype(jnp.dtype(c.compute_dtype))
         lvl0 = batch.levels[0]
