@@ -105,3 +105,20 @@ def test_no_clip_when_disabled() -> None:
     # plain adamw (no chain wrapper) state: (ScaleByAdamState, ...)
     state = tx.init(_params())
     assert isinstance(state[0], optax.ScaleByAdamState)
+
+
+def test_a_warmup_longer_than_the_run_warms_up_over_half_of_it():
+    """The default config's 16-step warm-up on a 4-step run (a smoke test, num_train_steps=4):
+    2 warm-up steps, then the decay (a warm-up shorter than the run is kept as it is)."""
+    from experiments.configs import synthetic
+    from sfpnet_jax.train.config import optimizer_config
+
+    config = synthetic.get_config()
+    assert config.optimizer.warmup_steps == 16
+    short = optimizer_config(config, 4)
+    assert short.warmup_steps == 2 and short.total_steps == 4
+    _, sched = make_optimizer(short)
+    lr = float(config.optimizer.lr)
+    np.testing.assert_allclose([float(sched(t)) for t in range(4)],
+                               [0.0, lr / 2, lr, lr * 0.5 ** 0.9], rtol=1e-6)
+    assert optimizer_config(config, 312).warmup_steps == 16

@@ -57,11 +57,15 @@ def total_steps(config, num_frames: int) -> int:
 
 def optimizer_config(config, num_steps: int) -> ml_collections.ConfigDict:
     """``config.optimizer`` resolved for a run of ``num_steps`` steps (the schedule's length;
-    ``clip_grad_norm`` 0 means no clipping)."""
+    ``clip_grad_norm`` 0 means no clipping). A ``warmup_steps`` of at least the run's length (a
+    config made for a longer run, shortened with ``num_train_steps``) warms up over the first
+    half of the run instead, so that the schedule still decays."""
     opt_cfg = config.optimizer.copy_and_resolve_references()
     with opt_cfg.unlocked():
         opt_cfg.total_steps = int(num_steps)
         opt_cfg.clip_grad_norm = opt_cfg.clip_grad_norm or None
+        if int(opt_cfg.get("warmup_steps", 0) or 0) >= int(num_steps) > 0:
+            opt_cfg.warmup_steps = int(num_steps) // 2
     return opt_cfg
 
 
