@@ -29,14 +29,13 @@ from sfpnet_jax.data import pipeline as input_pipeline
 from sfpnet_jax.model.sfpnet import Switches
 from sfpnet_jax.train import make_optimizer
 from sfpnet_jax.train import parallel, state as train_state, step as train_step
+from sfpnet_jax.train.config import optimizer_config
 
 cfg = tiny_config(cache)
 info = common.dataset_info(cfg)
 mcfg = common.model_config(cfg, info)
 ds = common.make_dataset(cfg, "train")
-opt_cfg = cfg.optimizer.copy_and_resolve_references()
-opt_cfg.total_steps = 10
-opt_cfg.clip_grad_norm = None
+opt_cfg = optimizer_config(cfg, 10)
 # Adam's eps as in test_ablate: with eps 1e-8, gradients that are zero up to rounding (the SFP
 # blocks' fc2 biases, whose shift the next BatchNorm removes: ~1e-9, different in the last bits
 # on 1 and 2 devices) become lr-sized steps of random sign; a larger eps keeps the update a

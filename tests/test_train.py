@@ -30,6 +30,11 @@ def tiny_config(tmp_cache: str, **over):
     c.model.block_reps = 1
     c.model.unet_layers = (1, 2, 3)
     c.model.drop_path_rate = 0.0
+    # the tests' own recipe, independent of the default run's: raw features (the authors'
+    # input), lr 3e-3 without warm-up (the tolerances of the 1-vs-2-device tests were set on it)
+    c.model.input_scale = ()
+    c.optimizer.lr = 3e-3
+    c.optimizer.warmup_steps = 0
     c.batch_size = 2
     c.num_train_steps = 4
     c.num_workers = 0
@@ -123,14 +128,13 @@ from sfpnet_jax.data import pipeline as input_pipeline
 from sfpnet_jax.model.sfpnet import Switches
 from sfpnet_jax.train import make_optimizer
 from sfpnet_jax.train import parallel, state as train_state, step as train_step
+from sfpnet_jax.train.config import optimizer_config
 
 cfg = tiny_config({cache!r})
 info = common.dataset_info(cfg)
 mcfg = common.model_config(cfg, info)
 ds = common.make_dataset(cfg, "train")
-opt_cfg = cfg.optimizer.copy_and_resolve_references()
-opt_cfg.total_steps = 10
-opt_cfg.clip_grad_norm = None
+opt_cfg = optimizer_config(cfg, 10)
 # Adam's eps as in test_ablate: with eps 1e-8, gradients that are zero up to rounding (the SFP
 # blocks' fc2 biases, whose shift the next BatchNorm removes: ~1e-9, different in the last bits
 # on 1 and 2 devices) become lr-sized steps of random sign; a larger eps keeps the update a
