@@ -48,6 +48,7 @@ sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
 from harness.rss import reset_hwm, vm_bytes  # noqa: E402  (scripts/ is on the path now)
+from sfpnet_jax.model.config import REMAT_CHOICES  # noqa: E402
 
 # Simulated spinning lidar (beams, azimuth steps) per nominal frame size at 0.05 m voxels
 # (measured: 32,541 / 74,568 / ~115k voxels for seed 0).
@@ -55,7 +56,7 @@ SIZES = {"30k": (32, 1500), "75k": (64, 1900), "115k": (96, 2150)}
 VOXEL_SIZE = 0.05
 CAPACITIES = {"80GB": 80e9, "141GB": 141e9}
 IMPLS = ("scan", "flat", "chunked", "grouped", "accelerator")
-REMATS = ("none", "block", "level")
+REMATS = REMAT_CHOICES
 DEFAULT_POINTS = "30k:1,75k:1,115k:1,115k:2"
 
 

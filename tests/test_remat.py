@@ -70,6 +70,40 @@ def test_remat_gives_the_same_loss_grads_and_stats(setup):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4, err_msg=mode)
 
 
+def _saved_activation_bytes(cfg, batch, variables) -> int:
+    """Bytes of the activations autodiff keeps for the backward pass (traced, not compiled)."""
+    from jax._src.ad_checkpoint import saved_residuals
+
+    model = SFPNet(cfg)
+
+    def forward(params, stats, batch):
+        logits, _ = model.apply({"params": params, "batch_stats": stats}, batch,
+                                Switches.full(cfg.focal_level), train=True,
+                                rngs={"dropout": jax.random.PRNGKey(3)}, mutable=["batch_stats"])
+        return logits.sum()
+
+    res = saved_residuals(forward, variables["params"], variables["batch_stats"], batch)
+    return sum(a.size * a.dtype.itemsize for a, src in res
+               if not src.startswith("from the argument"))
+
+
+def test_norm_remat_recomputes_only_normalisations_and_activations(setup):
+    """``remat="norm"``: the normalisation/activation outputs that feed a convolution or a
+    linear layer are recomputed in the backward pass instead of kept; the loss is
+    bit-identical, the gradients and statistics equal to float32 reassociation, and what
+    autodiff keeps shrinks (this config: 0.64x; the paper configuration at 32.5k voxels:
+    1.73 -> 1.13 GB)."""
+    batch, variables, r = setup
+    lean = SMALL.replace(remat="norm")
+    kept, kept_lean = (_saved_activation_bytes(c, batch, variables) for c in (SMALL, lean))
+    assert kept_lean < 0.75 * kept, (kept_lean, kept)
+    l0, s0, g0 = _run(_compiled_step(SMALL, batch, variables, r), batch, variables)
+    l1, s1, g1 = _run(_compiled_step(lean, batch, variables, r), batch, variables)
+    np.testing.assert_array_equal(np.asarray(l1), np.asarray(l0))
+    for a, b in zip(jax.tree_util.tree_leaves((g1, s1)), jax.tree_util.tree_leaves((g0, s0))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+
+
 def test_model_config_selects_the_chunked_lowering(setup):
     """``conv_impl="chunked"`` (tiny chunks: several per conv) matches the CPU lowering."""
     batch, variables, r = setup

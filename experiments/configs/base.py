@@ -23,7 +23,11 @@ def model_config(**overrides) -> ml_collections.ConfigDict:
         focal_dilation=False,
         # Our addition, empty (off) as in the authors' network: per-channel factors of the
         # point features before the input convolution (SFPNetConfig.input_scale).
-        input_scale=()))
+        input_scale=(),
+        # Runtime: the backward pass recomputes the normalisation/activation outputs that feed a
+        # convolution or linear layer (SFPNetConfig.remat): at the paper's frame sizes the step's
+        # CPU memory falls below the authors' at no cost in step time (docs/memory.md).
+        remat="norm"))
     m.update(overrides)
     return m
 

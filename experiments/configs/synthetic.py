@@ -38,7 +38,10 @@ def get_config():
     c.dataset_kwargs.seed = 0
     c.voxel_size = 0.2
     c.model = base.model_config(m=16, layers=(16, 24, 32, 48, 48), block_reps=1, drop_path_rate=0.0,
-                                input_scale=(0.1, 0.1, 0.5, 8.0))
+                                input_scale=(0.1, 0.1, 0.5, 8.0),
+                                # small frames: memory is no limit, and remat="norm" adds 13 s
+                                # (41 -> 54 s) to the step's compile
+                                remat="none")
     c.batch_size = 2
     c.num_epochs = 13
     # Coarser capacity ladder and four epochs read ahead: one compilation of the step.

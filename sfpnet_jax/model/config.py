@@ -17,7 +17,7 @@ def _per_level(v, n: int) -> tuple:
     return v
 
 
-REMAT_CHOICES = ("none", "block", "level")
+REMAT_CHOICES = ("none", "norm", "block", "level")
 # The lowerings of sfpnet_jax.sparse.ops.IMPLS (named here so that the config imports without
 # JAX/Flax, as the deployment runtime needs; a test keeps the two equal).
 CONV_IMPLS = ("scan", "flat", "chunked", "grouped", "accelerator", "auto")
@@ -80,9 +80,12 @@ class SFPNetConfig:
     # "grouped", "accelerator") and the bound on one chunk's temporaries of the chunked lowerings.
     conv_impl: str = "auto"
     conv_chunk_bytes: int = 64 << 20
-    # Runtime: rematerialisation in the backward pass ("none"; "block": every residual block and
-    # SFP block recomputes its forward from its input; "level": every residual stack and SFP block
-    # of a U-Net level does). Same results, less memory, more time.
+    # Runtime: rematerialisation in the backward pass ("none"; "norm": every BatchNorm/LayerNorm/
+    # activation whose output feeds a convolution or linear layer is recomputed from its input,
+    # which the backward keeps anyway: -31 % temporaries at no measured step-time cost, a slower
+    # compile; "block": every residual block and SFP block recomputes its forward from its
+    # input; "level": every residual stack and SFP block of a U-Net level does). Same results;
+    # "block" and "level" save more memory and cost step time (docs/memory.md).
     remat: str = "none"
 
     def __post_init__(self):

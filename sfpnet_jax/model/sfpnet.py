@@ -127,26 +127,45 @@ def remat_module(cls: type[nn.Module], enabled: bool, static_argnums: tuple[int,
     return nn_transforms.lift_transform(_recompute_after_grad, cls)
 
 
+def _lean_unit(method):
+    """``method`` (of a module whose submodules come from ``setup``) as a rematerialised unit
+    (:func:`_recompute_after_grad`): the backward pass keeps only its array arguments and
+    recomputes the rest once the gradient arrives. Used for a normalisation or activation and
+    the linear layer it feeds (``remat="norm"``): the linear layer's own forward output is not
+    needed by its backward, so XLA drops it from the recomputation, and what is recomputed is
+    only the cheap elementwise part whose output the linear layer would otherwise keep."""
+    return nn_transforms.lift_transform(_recompute_after_grad, method)
+
+
 class ResidualBlock(nn.Module):
     """BN -> ReLU -> 3^3 subm conv -> BN -> ReLU -> 3^3 subm conv, plus identity or 1x1 conv."""
 
     features: int
     cfg: SFPNetConfig
 
-    @nn.compact
-    def __call__(self, x: Array, level: Level, train: bool) -> Array:
+    def setup(self):
         c = self.cfg
         k3 = KernelSpec.cubic(3)
-        if x.shape[-1] == self.features:
-            shortcut = x
-        else:
-            shortcut = SubMConv3d(self.features, KernelSpec.cubic(1), name="i_branch")(x, level)
-        y = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name, name="bn1")(x, level.valid, train)
-        y = SubMConv3d(self.features, k3, impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
-                       name="conv1")(lean_grad.relu(y), level)
-        y = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name, name="bn2")(y, level.valid, train)
-        y = SubMConv3d(self.features, k3, impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
-                       name="conv2")(lean_grad.relu(y), level)
+        self.i_branch = SubMConv3d(self.features, KernelSpec.cubic(1))   # used when C_in != C_out
+        self.bn1 = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name)
+        self.conv1 = SubMConv3d(self.features, k3, impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes)
+        self.bn2 = BatchNorm(c.bn_eps, c.bn_momentum, c.bn_axis_name)
+        self.conv2 = SubMConv3d(self.features, k3, impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes)
+
+    def _unit1(self, x: Array, level: Level, train: bool) -> Array:
+        return self.conv1(lean_grad.relu(self.bn1(x, level.valid, train)), level)
+
+    def _unit2(self, x: Array, level: Level, train: bool) -> Array:
+        return self.conv2(lean_grad.relu(self.bn2(x, level.valid, train)), level)
+
+    _unit1_lean = _lean_unit(_unit1)
+    _unit2_lean = _lean_unit(_unit2)
+
+    def __call__(self, x: Array, level: Level, train: bool) -> Array:
+        shortcut = x if x.shape[-1] == self.features else self.i_branch(x, level)
+        lean = train and self.cfg.remat == "norm"
+        y = (self._unit1_lean if lean else self._unit1)(x, level, train)
+        y = (self._unit2_lean if lean else self._unit2)(y, level, train)
         return y + shortcut
 
 
@@ -165,15 +184,25 @@ class ResidualStack(nn.Module):
 class FocalLayer(nn.Module):
     """One focal level: ``LayerNorm(GELU(SubMConv_k(ctx)))``."""
 
+    features: int
     spec: KernelSpec
     cfg: SFPNetConfig
 
-    @nn.compact
-    def __call__(self, ctx: Array, level: Level) -> Array:
+    def setup(self):
         c = self.cfg
-        ctx = SubMConv3d(ctx.shape[-1], self.spec, use_bias=True, impl=c.conv_impl,
-                         chunk_bytes=c.conv_chunk_bytes, name="ctx")(ctx, level)
-        return LayerNorm(self.cfg.ln_eps, name="ln")(lean_grad.gelu(ctx))
+        self.ctx = SubMConv3d(self.features, self.spec, use_bias=True, impl=c.conv_impl,
+                              chunk_bytes=c.conv_chunk_bytes)
+        self.ln = LayerNorm(c.ln_eps)
+
+    def _act_norm(self, h: Array) -> Array:
+        return self.ln(lean_grad.gelu(h))
+
+    _act_norm_lean = _lean_unit(_act_norm)
+
+    def __call__(self, ctx: Array, level: Level, train: bool) -> Array:
+        h = self.ctx(ctx, level)
+        lean = train and self.cfg.remat == "norm"
+        return (self._act_norm_lean if lean else self._act_norm)(h)
 
 
 class SFPM(nn.Module):
@@ -186,7 +215,8 @@ class SFPM(nn.Module):
     cfg: SFPNetConfig
 
     @nn.compact
-    def __call__(self, x: Array, level: Level, num_frames: int, switches: Switches) -> Array:
+    def __call__(self, x: Array, level: Level, num_frames: int, switches: Switches,
+                 train: bool = False) -> Array:
         c = x.shape[-1]
         num_l = len(self.specs)
         n_gates = num_l + (1 if self.cfg.global_pool else 0)
@@ -195,9 +225,11 @@ class SFPM(nn.Module):
         ctx_all = jnp.zeros_like(ctx)
         ctx_last = jnp.zeros_like(ctx)
         for l, spec in enumerate(self.specs):
-            ctx = FocalLayer(spec, self.cfg, name=f"focal_layers_{l}")(ctx, level)
-            active = switches.focal_levels > l
-            ctx_all = ctx_all + jnp.where(active, ctx * gates[:, l:l + 1], 0.0)
+            ctx = FocalLayer(c, spec, self.cfg, name=f"focal_layers_{l}")(ctx, level, train)
+            # A switched-off level's gate is multiplied by 0 (not a select of the product, whose
+            # backward pass would keep an [N, C] array per level); values are the same.
+            active = (switches.focal_levels > l).astype(ctx.dtype)
+            ctx_all = ctx_all + ctx * (gates[:, l:l + 1] * active)
             ctx_last = jnp.where(switches.focal_levels == l + 1, ctx, ctx_last)
         if self.cfg.global_pool:
             pooled = ops.segment_mean(ctx_last.astype(jnp.float32), level.sample_id, num_frames)
@@ -213,25 +245,39 @@ class SFPM(nn.Module):
 class SFPBlock(nn.Module):
     """``x + DropPath(SFPM(LN(x)))`` then ``x + DropPath(MLP(LN(x)))``."""
 
+    features: int
     specs: tuple[KernelSpec, ...]
     cfg: SFPNetConfig
     drop_path_rate: float
 
-    @nn.compact
+    def setup(self):
+        c = self.cfg
+        self.norm1 = LayerNorm(c.ln_eps)
+        self.modulation = SFPM(self.specs, c)
+        self.norm2 = LayerNorm(c.ln_eps)
+        self.fc1 = Dense(int(self.features * c.mlp_ratio))
+        self.fc2 = Dense(self.features)
+
+    def _norm_fc1(self, x: Array) -> Array:
+        return self.fc1(self.norm2(x))
+
+    def _act_fc2(self, h: Array) -> Array:
+        return self.fc2(lean_grad.gelu(h))
+
+    _norm_fc1_lean = _lean_unit(_norm_fc1)
+    _act_fc2_lean = _lean_unit(_act_fc2)
+
     def __call__(self, x: Array, level: Level, num_frames: int, switches: Switches,
                  train: bool) -> Array:
-        c = x.shape[-1]
         det = not train or self.drop_path_rate == 0.0
         rng1 = rng2 = None
         if not det:
             rng1, rng2 = jax.random.split(self.make_rng("dropout"))
-        y = LayerNorm(self.cfg.ln_eps, name="norm1")(x)
-        y = SFPM(self.specs, self.cfg, name="modulation")(y, level, num_frames, switches)
+        lean = train and self.cfg.remat == "norm"
+        y = self.modulation(self.norm1(x), level, num_frames, switches, train)
         out = x + drop_path(y, self.drop_path_rate, rng1, det)
-        y = LayerNorm(self.cfg.ln_eps, name="norm2")(out)
-        hidden = int(c * self.cfg.mlp_ratio)
-        y = Dense(hidden, name="fc1")(y)
-        y = Dense(c, name="fc2")(lean_grad.gelu(y))
+        y = (self._norm_fc1_lean if lean else self._norm_fc1)(out)
+        y = (self._act_fc2_lean if lean else self._act_fc2)(y)
         out = out + drop_path(y, self.drop_path_rate, rng2, det)
         # Switched off, the block is the identity.
         return jnp.where(switches.sfp_blocks > 0, out, x)
@@ -252,9 +298,14 @@ class DownPath(nn.Module):
                                chunk_bytes=self.cfg.conv_chunk_bytes)
         nn.share_scope(self, self.down)
 
+    def _path(self, x: Array, level: Level, coarse: Level, train: bool) -> Array:
+        return self.down(lean_grad.relu(self.bn(x, level.valid, train)), level, coarse)
+
+    _path_lean = _lean_unit(_path)
+
     def __call__(self, x: Array, level: Level, coarse: Level, train: bool) -> Array:
-        y = lean_grad.relu(self.bn(x, level.valid, train))
-        return self.down(y, level, coarse)
+        lean = train and self.cfg.remat == "norm"
+        return (self._path_lean if lean else self._path)(x, level, coarse, train)
 
 
 class UpPath(nn.Module):
@@ -270,9 +321,14 @@ class UpPath(nn.Module):
                            chunk_bytes=self.cfg.conv_chunk_bytes)
         nn.share_scope(self, self.up)
 
+    def _path(self, x: Array, coarse: Level, fine: Level, train: bool) -> Array:
+        return self.up(lean_grad.relu(self.bn(x, coarse.valid, train)), coarse, fine)
+
+    _path_lean = _lean_unit(_path)
+
     def __call__(self, x: Array, coarse: Level, fine: Level, train: bool) -> Array:
-        y = lean_grad.relu(self.bn(x, coarse.valid, train))
-        return self.up(y, coarse, fine)
+        lean = train and self.cfg.remat == "norm"
+        return (self._path_lean if lean else self._path)(x, coarse, fine, train)
 
 
 class UBlock(nn.Module):
@@ -290,7 +346,7 @@ class UBlock(nn.Module):
         x = stack(planes, c, name="blocks")(x, lvl, train)
         if c.has_sfp_block(self.level):
             sfp = remat_module(SFPBlock, c.remat in ("block", "level"), static_argnums=(3, 5))
-            x = sfp(c.focal_kernels(self.level), c, c.drop_path(self.level),
+            x = sfp(planes, c.focal_kernels(self.level), c, c.drop_path(self.level),
                     name="focalblk")(x, lvl, batch.num_frames, switches, train)
         if self.level + 1 < c.num_levels:
             coarse = batch.levels[self.level + 1]
