@@ -61,10 +61,11 @@ else
     # step time of the accelerator lowering next to flat's (grouped = ragged_dot at 30k only)
     want memory && part bench_memory 240 python scripts/bench_memory.py --points 30k:1,115k:1 \
         --impls chunked,flat --run --steps 3 --timeout 110 --json "$OUT/bench_memory.json"
-    # the paper batch (8 x ~115k voxels) with the accelerator lowering and remat=block, run:
-    # does it fit one device, and at what step time (XLA:CPU's analysis: 21.05 GB peak)
+    # the paper batch (8 x ~115k voxels) with the accelerator lowering and the dataset configs'
+    # remat=norm, run: does it fit one device, and at what step time (XLA:CPU's analysis:
+    # 33.76 GB peak; 21.05 GB with remat=block)
     want memory_remat && part bench_memory_remat 200 python scripts/bench_memory.py --points 115k:8 \
-        --impls chunked --remat block --run --steps 2 --timeout 190 --json "$OUT/bench_memory_remat.json"
+        --impls chunked --remat norm --run --steps 2 --timeout 190 --json "$OUT/bench_memory_remat.json"
     want memory_grouped && part bench_memory_grouped 150 python scripts/bench_memory.py --points 30k:1 \
         --impls grouped --run --steps 3 --timeout 140 --json "$OUT/bench_memory_grouped.json"
 fi
