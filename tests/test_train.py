@@ -132,7 +132,7 @@ from sfpnet_jax.train.config import optimizer_config
 
 cfg = tiny_config({cache!r})
 info = common.dataset_info(cfg)
-mcfg = common.model_config(cfg, info)
+mcfg = common.model_config(cfg, info).replace(remat={remat!r})
 ds = common.make_dataset(cfg, "train")
 opt_cfg = optimizer_config(cfg, 10)
 # Adam's eps as in test_ablate: with eps 1e-8, gradients that are zero up to rounding (the SFP
@@ -158,9 +158,10 @@ print("RESULT" + json.dumps(out))
 
 
 @pytest.mark.slow      # a 2-device subprocess compiling the step twice (~70 s on 2 cores); CI runs it with the slow tests
-def test_two_devices_equal_one_device(cache):
+@pytest.mark.parametrize("remat", ["none", "norm"])   # norm: the dataset configs' recomputation under shard_map
+def test_two_devices_equal_one_device(cache, remat):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    code = MULTI_DEVICE_SCRIPT.format(repo=str(REPO), cache=cache)
+    code = MULTI_DEVICE_SCRIPT.format(repo=str(REPO), cache=cache, remat=remat)
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout.split("RESULT")[-1])
