@@ -4,7 +4,7 @@ for each conv lowering and remat choice, on simulated frames of ~30k, ~75k and ~
 accelerator.
 
     python scripts/bench_memory.py [--points 30k:1,75k:1,115k:1,115k:2] [--impls scan,chunked,flat]
-                                   [--remat none] [--chunk-mb 64] [--config paper|default]
+                                   [--remat none|norm|block|level,...] [--chunk-mb 64] [--config paper|default]
                                    [--run-cpu [--steps 3]] [--official DIR] [--json PATH]
 
 Every point (frame size x frames per step x lowering x remat) is compiled in its own subprocess
