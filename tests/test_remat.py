@@ -91,8 +91,8 @@ def test_norm_remat_recomputes_only_normalisations_and_activations(setup):
     """``remat="norm"``: the normalisation/activation outputs that feed a convolution or a
     linear layer are recomputed in the backward pass instead of kept; the loss is
     bit-identical, the gradients and statistics equal to float32 reassociation, and what
-    autodiff keeps shrinks (this config: 0.68x; the paper configuration at 32.5k voxels:
-    1.63 -> 1.03 GB)."""
+    autodiff keeps shrinks (this config: 0.70x; the paper configuration at 32.5k voxels:
+    1.73 -> 1.13 GB)."""
     batch, variables, r = setup
     lean = SMALL.replace(remat="norm")
     kept, kept_lean = (_saved_activation_bytes(c, batch, variables) for c in (SMALL, lean))

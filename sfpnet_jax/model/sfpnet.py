@@ -226,10 +226,8 @@ class SFPM(nn.Module):
         ctx_last = jnp.zeros_like(ctx)
         for l, spec in enumerate(self.specs):
             ctx = FocalLayer(c, spec, self.cfg, name=f"focal_layers_{l}")(ctx, level, train)
-            # A switched-off level's gate is multiplied by 0 (not a select of the product, whose
-            # backward pass would keep an [N, C] array per level); values are the same.
-            active = (switches.focal_levels > l).astype(ctx.dtype)
-            ctx_all = ctx_all + ctx * (gates[:, l:l + 1] * active)
+            active = switches.focal_levels > l
+            ctx_all = ctx_all + jnp.where(active, ctx * gates[:, l:l + 1], 0.0)
             ctx_last = jnp.where(switches.focal_levels == l + 1, ctx, ctx_last)
         if self.cfg.global_pool:
             pooled = ops.segment_mean(ctx_last.astype(jnp.float32), level.sample_id, num_frames)
