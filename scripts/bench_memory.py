@@ -114,28 +114,18 @@ def residual_bytes(model_cfg, state, host, switches) -> dict:
     schedules the program, so it shows rematerialisation's effect even where XLA:CPU's
     temporaries do not."""
     import jax
-    import numpy as np
-    from jax._src.ad_checkpoint import saved_residuals
 
     from sfpnet_jax.model.sfpnet import SFPNet
+    from sfpnet_jax.train.step_profile import saved_activation_bytes
 
     model = SFPNet(model_cfg.replace(bn_axis_name=None))   # one device: no statistics all-reduce
     sds = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
     params = jax.tree_util.tree_map(sds, state.params)
     stats = jax.tree_util.tree_map(sds, state.batch_stats)
     batch0 = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), host)
-
-    def forward(params, stats, batch):
-        logits, _ = model.apply({"params": params, "batch_stats": stats}, batch, switches,
-                                train=True, rngs={"dropout": jax.random.PRNGKey(0)},
-                                mutable=["batch_stats"])
-        return logits.sum()
-
-    res = saved_residuals(forward, params, stats, batch0)
-    size = lambda a: int(np.prod(a.shape)) * a.dtype.itemsize
-    inputs = sum(size(a) for a, src in res if src.startswith("from the argument"))
-    return {"saved_residual_bytes": sum(size(a) for a, _ in res) - inputs,
-            "saved_input_bytes": inputs, "saved_residual_count": len(res)}
+    saved, inputs, count = saved_activation_bytes(model, params, stats, batch0, switches)
+    return {"saved_residual_bytes": saved, "saved_input_bytes": inputs,
+            "saved_residual_count": count}
 
 
 def measure_point(config_name: str, size: str, batch: int, impl: str, remat: str, chunk_mb: int,

@@ -11,6 +11,7 @@ from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches
 from sfpnet_jax.sparse.batch import build_batch
 from sfpnet_jax.train.state import init_variables
+from sfpnet_jax.train.step_profile import saved_activation_bytes
 from tests.test_model import make_frame
 
 # Two levels, one residual block per stage, two focal levels: the smallest config that has every
@@ -72,19 +73,8 @@ def test_remat_gives_the_same_loss_grads_and_stats(setup):
 
 def _saved_activation_bytes(cfg, batch, variables) -> int:
     """Bytes of the activations autodiff keeps for the backward pass (traced, not compiled)."""
-    from jax._src.ad_checkpoint import saved_residuals
-
-    model = SFPNet(cfg)
-
-    def forward(params, stats, batch):
-        logits, _ = model.apply({"params": params, "batch_stats": stats}, batch,
-                                Switches.full(cfg.focal_level), train=True,
-                                rngs={"dropout": jax.random.PRNGKey(3)}, mutable=["batch_stats"])
-        return logits.sum()
-
-    res = saved_residuals(forward, variables["params"], variables["batch_stats"], batch)
-    return sum(a.size * a.dtype.itemsize for a, src in res
-               if not src.startswith("from the argument"))
+    return saved_activation_bytes(SFPNet(cfg), variables["params"], variables["batch_stats"],
+                                  batch, Switches.full(cfg.focal_level))[0]
 
 
 def test_norm_remat_recomputes_only_normalisations_and_activations(setup):

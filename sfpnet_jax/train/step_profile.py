@@ -43,7 +43,7 @@ from sfpnet_jax.train.step import CHECK_VMA, make_grad_step
 
 __all__ = ["GROUPS", "dense_matmul_flops", "device_peak_mb", "in_situ_split", "median_time",
            "profile_layers", "profile_optimizer", "profile_table", "step_layers", "tile_utilization",
-           "trace_categories", "useful_flops"]
+           "saved_activation_bytes", "trace_categories", "useful_flops"]
 
 # The module groups of :func:`profile_table`, in table order (``step_layers``' ``group`` field).
 GROUPS = ("focal k3", "focal k5", "focal k7", "residual k3", "down", "up", "linear", "norm/act")
@@ -74,6 +74,27 @@ def device_peak_mb() -> float | None:
     stats = jax.local_devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     return None if peak is None else peak / 2**20
+
+
+def saved_activation_bytes(model, params: Any, stats: Any, batch: SparseBatch,
+                           switches) -> tuple[int, int, int]:
+    """What reverse-mode autodiff keeps for the backward pass of ``model``'s training forward
+    (``jax._src.ad_checkpoint.saved_residuals``, traced only: arrays or shape structs both do):
+    ``(activation bytes, bytes of saved values that are the inputs themselves, number of saved
+    values)``. Independent of
+    how a backend schedules the program, so it shows what rematerialisation changes."""
+    from jax._src.ad_checkpoint import saved_residuals  # noqa: PLC0415
+
+    def forward(params, stats, batch):
+        logits, _ = model.apply({"params": params, "batch_stats": stats}, batch, switches,
+                                train=True, rngs={"dropout": jax.random.PRNGKey(0)},
+                                mutable=["batch_stats"])
+        return logits.sum()
+
+    res = saved_residuals(forward, params, stats, batch)
+    size = lambda a: int(np.prod(a.shape)) * a.dtype.itemsize
+    inputs = sum(size(a) for a, src in res if src.startswith("from the argument"))
+    return sum(size(a) for a, _ in res) - inputs, inputs, len(res)
 
 
 def tile_utilization(batch: SparseBatch) -> dict[str, dict]:
