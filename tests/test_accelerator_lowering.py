@@ -221,8 +221,12 @@ def test_selection_argument_environment_and_errors(monkeypatch):
         ops.resolve_impl("gpu")
     spec = KernelSpec.cubic(3)
     _, rb, x, w, _ = _subm_case(spec, 1, n=20)
-    with pytest.raises(UserInputError, match="chunk_bytes"):
-        ops.subm_conv(x, w, rb, spec, impl="chunked", chunk_bytes=0)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(UserInputError, match="chunk_bytes"):
+            ops.subm_conv(x, w, rb, spec, impl="chunked", chunk_bytes=bad)
+    # 0 (and None) mean "auto": the bound of the default backend's devices
+    np.testing.assert_array_equal(ops.subm_conv(x, w, rb, spec, impl="chunked", chunk_bytes=0),
+                                  ops.subm_conv(x, w, rb, spec, impl="chunked", chunk_bytes=None))
 
 
 def test_environment_variable_reaches_the_conv(monkeypatch):
@@ -231,7 +235,11 @@ def test_environment_variable_reaches_the_conv(monkeypatch):
     _, rb, x, w, _ = _subm_case(spec, 2, n=40)
     monkeypatch.setenv(ops.ENV_IMPL, "accelerator")
     text = str(jax.make_jaxpr(lambda x, w: ops.subm_conv(x, w, rb, spec))(x, w))
-    assert "custom_vjp_call" in text and "scan" in text
+    assert "custom_vjp_call" in text and "_chunked_conv_fwd" in text
+    # one chunk holds these tiles: no loop; a small bound makes one
+    assert "scan" not in text
+    text = str(jax.make_jaxpr(lambda x, w: ops.subm_conv(x, w, rb, spec, chunk_bytes=1))(x, w))
+    assert "_chunked_conv_fwd" in text and "scan" in text
     monkeypatch.setenv(ops.ENV_IMPL, "flat")
     text = str(jax.make_jaxpr(lambda x, w: ops.subm_conv(x, w, rb, spec))(x, w))
     assert "custom_vjp_call" not in text

@@ -115,4 +115,4 @@ def test_bad_runtime_choices_are_user_errors():
     with pytest.raises(UserInputError, match="conv_impl"):
         SFPNetConfig(conv_impl="cuda")
     with pytest.raises(UserInputError, match="conv_chunk_bytes"):
-        SFPNetConfig(conv_chunk_bytes=0)
+        SFPNetConfig(conv_chunk_bytes=-1)

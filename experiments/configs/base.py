@@ -27,7 +27,11 @@ def model_config(**overrides) -> ml_collections.ConfigDict:
         # Runtime: the backward pass recomputes the normalisation/activation outputs that feed a
         # convolution or linear layer (SFPNetConfig.remat): at the paper's frame sizes the step's
         # CPU memory falls below the authors' at no cost in step time (docs/memory.md).
-        remat="norm"))
+        remat="norm",
+        # Runtime, chosen per machine (SFPNetConfig): float32 matmuls stay float32 on GPUs/TPUs
+        # ("auto"; "high" allows TF32 / 3-pass bf16), and the chunk bound of the accelerator
+        # conv lowering comes from the devices' memory (0 = auto; bytes to override).
+        matmul_precision="auto", conv_chunk_bytes=0))
     m.update(overrides)
     return m
 

@@ -18,6 +18,10 @@ def _per_level(v, n: int) -> tuple:
 
 
 REMAT_CHOICES = ("none", "norm", "block", "level")
+# jax.default_matmul_precision values, and "auto": "highest" for float32 compute (float32 matmuls
+# stay float32 on GPUs, which would otherwise use TF32, and on TPUs, which would use one bf16
+# pass), "default" for bfloat16 compute (its inputs are bf16 anyway).
+MATMUL_PRECISIONS = ("auto", "default", "high", "highest", "bfloat16", "tensorfloat32", "float32")
 # The lowerings of sfpnet_jax.sparse.ops.IMPLS (named here so that the config imports without
 # JAX/Flax, as the deployment runtime needs; a test keeps the two equal).
 CONV_IMPLS = ("scan", "flat", "chunked", "grouped", "accelerator", "auto")
@@ -73,13 +77,20 @@ class SFPNetConfig:
     # data-parallel training under shard_map (None: single program).
     bn_axis_name: str | None = None
     # Runtime: activations and matmuls in this dtype ("bfloat16" for mixed precision); parameters,
-    # normalisation statistics, pooling and logits stay float32.
+    # normalisation statistics, pooling, logits, loss and softmax stay float32, and every conv
+    # and matmul sums its bf16 products in float32 (dW in float32).
     compute_dtype: str = "float32"
+    # Runtime: the precision of float32 matmuls and convolutions (MATMUL_PRECISIONS; "auto":
+    # "highest" for float32 compute, "default" for bfloat16). "high"/"tensorfloat32" trade
+    # exactness for speed on GPUs (TF32) and TPUs (3 bf16 passes).
+    matmul_precision: str = "auto"
     # Runtime: the sparse-convolution lowering (sfpnet_jax.sparse.ops: "auto" = $SFPNET_CONV_IMPL
     # if set, else "scan" on CPU and "accelerator" on GPU/TPU; or "scan", "flat", "chunked",
-    # "grouped", "accelerator") and the bound on one chunk's temporaries of the chunked lowerings.
+    # "grouped", "accelerator") and the bound on one chunk's temporaries of the chunked lowerings
+    # (0 = auto: chosen from the devices the step is lowered for, sfpnet_jax.sparse.devices:
+    # 64 MiB on CPUs, 1/16 of the device memory on GPUs/TPUs; an explicit value overrides it).
     conv_impl: str = "auto"
-    conv_chunk_bytes: int = 64 << 20
+    conv_chunk_bytes: int = 0
     # Runtime: rematerialisation in the backward pass ("none"; "norm": every BatchNorm/LayerNorm/
     # activation whose output feeds a convolution or linear layer is recomputed from its input,
     # which the backward keeps anyway: -31 % temporaries at no measured step-time cost, a slower
@@ -98,9 +109,12 @@ class SFPNetConfig:
             raise UserInputError(f"model config remat must be one of {', '.join(REMAT_CHOICES)}; "
                                  f"got {self.remat!r}")
         if (isinstance(self.conv_chunk_bytes, bool) or not isinstance(self.conv_chunk_bytes, int)
-                or self.conv_chunk_bytes <= 0):
-            raise UserInputError("model config conv_chunk_bytes must be a positive integer, got "
-                                 f"{self.conv_chunk_bytes!r}")
+                or self.conv_chunk_bytes < 0):
+            raise UserInputError("model config conv_chunk_bytes must be a positive integer (0: auto), "
+                                 f"got {self.conv_chunk_bytes!r}")
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise UserInputError(f"model config matmul_precision must be one of "
+                                 f"{', '.join(MATMUL_PRECISIONS)}; got {self.matmul_precision!r}")
         scale = tuple(float(x) for x in self.input_scale)
         if scale and len(scale) != self.input_c:
             raise UserInputError(f"model config input_scale has {len(scale)} factors, the input has "
@@ -163,6 +177,31 @@ class SFPNetConfig:
                 if "focal_level" not in cfg:
                     kw["focal_level"] = len(kw[k][0]) - 1
         return cls(**kw)
+
+    @property
+    def resolved_matmul_precision(self) -> str:
+        """``matmul_precision`` with ``auto`` resolved by the compute dtype."""
+        if self.matmul_precision != "auto":
+            return self.matmul_precision
+        return "highest" if self.compute_dtype == "float32" else "default"
+
+    def for_devices(self, devices) -> "SFPNetConfig":
+        """This config with its ``auto`` runtime choices (conv lowering, chunk bound) made for
+        ``devices``, the devices a program is lowered for (sfpnet_jax.sparse.devices), so that
+        a step lowered for compile-only H100s is the H100's own program. ``$SFPNET_CONV_IMPL``,
+        when set, keeps deciding an ``auto`` lowering."""
+        import os
+
+        from sfpnet_jax.sparse import devices as dev
+        from sfpnet_jax.sparse.ops import ENV_IMPL
+
+        devices = list(devices)
+        kw = {}
+        if self.conv_impl == "auto" and devices and not os.environ.get(ENV_IMPL, "").strip():
+            kw["conv_impl"] = dev.conv_impl_for(devices)
+        if self.conv_chunk_bytes == 0 and devices:
+            kw["conv_chunk_bytes"] = dev.chunk_bytes_for(devices)
+        return self.replace(**kw) if kw else self
 
     def replace(self, **kw) -> "SFPNetConfig":
         return dataclasses.replace(self, **kw)

@@ -80,7 +80,17 @@ class Dense(nn.Module):
     @nn.compact
     def __call__(self, x: Array) -> Array:
         return nn.Dense(self.features, kernel_init=torch_default_init,
-                        bias_init=torch_bias_init(x.shape[-1]), dtype=x.dtype, name="dense")(x)
+                        bias_init=torch_bias_init(x.shape[-1]), dtype=x.dtype,
+                        dot_general=_accumulating_dot_general, name="dense")(x)
+
+
+def _accumulating_dot_general(lhs, rhs, dimension_numbers, precision=None, **kwargs):
+    """``lax.dot_general`` summing in float32 for bfloat16 inputs (ops.acc_dtype), rounded once
+    to the inputs' dtype: Flax's Dense would otherwise ask for a bfloat16 result."""
+    kwargs.pop("preferred_element_type", None)
+    out = jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
+                              preferred_element_type=ops.acc_dtype(lhs, rhs), **kwargs)
+    return out.astype(jnp.result_type(lhs, rhs))
 
 
 def drop_path(x: Array, rate: float, rng: Array | None, deterministic: bool) -> Array:
@@ -380,23 +390,25 @@ class SFPNet(nn.Module):
     def __call__(self, batch: SparseBatch, switches: Switches | None = None,
                  train: bool = False) -> Array:
         c = self.cfg
-        if switches is None:
-            switches = Switches.full(c.focal_level)
-        check_kernels(batch, c.kernels_per_level())
-        feats = batch.feats
-        if feats.shape[-1] != c.input_c:
-            raise ValueError(f"SFPNet: batch has {feats.shape[-1]} feature channels, config "
-                             f"input_c={c.input_c}")
-        if c.input_scale:
-            feats = feats * jnp.asarray(c.input_scale, feats.dtype)
-        x = jnp.concatenate([feats, positional_embedding(batch.positions)], axis=-1)
-        x = x.astype(jnp.dtype(c.compute_dtype))
-        lvl0 = batch.levels[0]
-        x = SubMConv3d(c.m, KernelSpec.cubic(3), impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
-                       name="input_conv")(x, lvl0)
-        x = UBlock(c, 0, name="unet")(x, batch, switches, train)
-        x = OutputLayer(c, name="output_layer")(x, lvl0, train)
-        return Dense(c.classes, name="linear")(x).astype(jnp.float32)
+        # matmul precision chosen in the config (the backward is scoped by the train step)
+        with jax.default_matmul_precision(c.resolved_matmul_precision):
+            if switches is None:
+                switches = Switches.full(c.focal_level)
+            check_kernels(batch, c.kernels_per_level())
+            feats = batch.feats
+            if feats.shape[-1] != c.input_c:
+                raise ValueError(f"SFPNet: batch has {feats.shape[-1]} feature channels, config "
+                                 f"input_c={c.input_c}")
+            if c.input_scale:
+                feats = feats * jnp.asarray(c.input_scale, feats.dtype)
+            x = jnp.concatenate([feats, positional_embedding(batch.positions)], axis=-1)
+            x = x.astype(jnp.dtype(c.compute_dtype))
+            lvl0 = batch.levels[0]
+            x = SubMConv3d(c.m, KernelSpec.cubic(3), impl=c.conv_impl, chunk_bytes=c.conv_chunk_bytes,
+                           name="input_conv")(x, lvl0)
+            x = UBlock(c, 0, name="unet")(x, batch, switches, train)
+            x = OutputLayer(c, name="output_layer")(x, lvl0, train)
+            return Dense(c.classes, name="linear")(x).astype(jnp.float32)
 
 
 def count_params(cfg: SFPNetConfig) -> int:

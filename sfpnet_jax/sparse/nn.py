@@ -83,7 +83,8 @@ class SubMConv3d(nn.Module):
         fan_in = self.spec.volume * x.shape[-1]
         bias = (self.param("bias", torch_bias_init(fan_in), (self.features,))
                 if self.use_bias else None)
-        kernel = kernel.astype(x.dtype)
+        # The float32 kernel goes to the op, which multiplies in x's dtype and accumulates (and
+        # returns dW) in float32 (sfpnet_jax.sparse.ops.acc_dtype).
         bias = None if bias is None else bias.astype(x.dtype)
         if self.spec.volume == 1:
             return ops.pointwise_conv(x, kernel[0], bias)
@@ -106,7 +107,7 @@ class DownConv3d(nn.Module):
         kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
         if self.is_initializing():
             return _init_output(coarse.capacity, self.features, x.dtype)
-        return ops.down_conv(x, kernel.astype(x.dtype), fine.down, coarse.capacity, impl=self.impl,
+        return ops.down_conv(x, kernel, fine.down, coarse.capacity, impl=self.impl,
                              chunk_bytes=self.chunk_bytes)
 
 
@@ -124,7 +125,7 @@ class UpConv3d(nn.Module):
         kernel = self.param("kernel", torch_default_init, (8, x.shape[-1], self.features))
         if self.is_initializing():
             return _init_output(fine.capacity, self.features, x.dtype)
-        return ops.up_conv(x, kernel.astype(x.dtype), fine.down, fine.capacity, impl=self.impl,
+        return ops.up_conv(x, kernel, fine.down, fine.capacity, impl=self.impl,
                            chunk_bytes=self.chunk_bytes)
 
 

@@ -98,11 +98,22 @@ _resolve = resolve_impl
 
 
 def _check_chunk_bytes(chunk_bytes: int | None) -> int:
-    if chunk_bytes is None:
-        return DEFAULT_CHUNK_BYTES
-    if isinstance(chunk_bytes, bool) or not isinstance(chunk_bytes, int) or chunk_bytes <= 0:
-        raise ConvImplError(f"chunk_bytes must be a positive number of bytes, got {chunk_bytes!r}")
+    """``chunk_bytes`` checked; None or 0 (auto): chosen from the default backend's first device
+    (:func:`sfpnet_jax.sparse.devices.chunk_bytes_for`)."""
+    if chunk_bytes is None or (chunk_bytes == 0 and not isinstance(chunk_bytes, bool)):
+        from sfpnet_jax.sparse.devices import chunk_bytes_for
+
+        return chunk_bytes_for(jax.devices()[:1])
+    if isinstance(chunk_bytes, bool) or not isinstance(chunk_bytes, int) or chunk_bytes < 0:
+        raise ConvImplError(f"chunk_bytes must be a positive number of bytes (0: auto), got {chunk_bytes!r}")
     return chunk_bytes
+
+
+def acc_dtype(*xs) -> jnp.dtype:
+    """The accumulation dtype of products of ``xs``: float32 for 16-bit floats (bfloat16
+    inputs, float32 sums, as mixed precision is done), else their result type."""
+    dt = jnp.result_type(*xs)
+    return jnp.dtype(jnp.float32) if jnp.issubdtype(dt, jnp.floating) and jnp.dtype(dt).itemsize < 4 else dt
 
 
 def zero_after(after: jax.Array, dtype) -> jax.Array:
@@ -343,6 +354,7 @@ def _scan_forward(x, w, in_rows, out_rows, kernel, acc0):
     Wide layers: one outer step per kernel offset that has pairs (``w[k]`` is sliced once
     there), then its pairs in chunks and sub-tiles. Narrow ones: one flat loop over sub-tiles."""
     dt = acc0.dtype
+    w = w.astype(x.dtype)                      # products in the compute dtype, sums in dt
     num_out = acc0.shape[0]
     sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, x.shape[0], sub, w.shape[0])
@@ -397,10 +409,13 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
     ``[C, D]`` carry and written once."""
     sub = _sub_tile(in_rows.shape[1], w.shape[1], w.shape[2])
     g = g.astype(x.dtype)
+    dt = acc_dtype(x)                           # dx0's and dW's accumulation dtype
+    dw_dtype = jnp.promote_types(w.dtype, dt)
+    w = w.astype(x.dtype)
     num_in = x.shape[0]
     in_s, out_s, groups = _real_subtiles(in_rows, out_rows, kernel, num_in, sub, w.shape[0])
     in_ext = _spare_slot(in_s, num_in)
-    dw0 = _zeros_after(w.shape, w.dtype, g)
+    dw0 = _zeros_after(w.shape, dw_dtype, g)
     refs = (x, w, in_rows, out_rows, kernel, g)
 
     def buffers(rows):
@@ -411,12 +426,12 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
         """One sub-tile or chunk: its dx scattered into ``dx``, its dW[k] term added to ``dwk``."""
         bg = lax.dynamic_update_slice(bg, _gather_rows(g, rows_out), (0, 0))          # [S+1, D], last row 0
         bx = lax.dynamic_update_slice(bx, _gather_rows(x, rows_in_ext[:-1]), (0, 0))  # [S+1, C], last row 0
-        dxt = jnp.dot(bg, wkt)                                                          # g @ W[k].T  [S+1, C]
+        dxt = jnp.dot(bg, wkt, preferred_element_type=dt)                               # g @ W[k].T  [S+1, C]
         dx = _scatter_add_rows(dx, rows_in_ext, dxt.astype(dx.dtype))
         # x.T @ g [C, D]: a dot contracting over the rows of both operands runs at half the
         # speed of a row-major [C, R] @ [R, D] on XLA:CPU; the barrier keeps the transpose from
         # being folded back into the dot's dimension numbers (a physical 128 KB copy at C=128).
-        dwk = dwk + jnp.dot(_materialize(bx.T), bg).astype(dwk.dtype)
+        dwk = dwk + jnp.dot(_materialize(bx.T), bg, preferred_element_type=dt).astype(dwk.dtype)
         return dwk, dx, bx, bg
 
     if _per_offset(w):
@@ -425,7 +440,7 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
         def init(k, carry):
             dx, dw, bufs = carry
             wkt = _materialize(lax.dynamic_index_in_dim(w, k, 0, keepdims=False).T)   # [D, C]
-            return wkt, (vary_like(_zeros_after(w.shape[1:], w.dtype, g), refs), dx, bufs, dw)
+            return wkt, (vary_like(_zeros_after(w.shape[1:], dw_dtype, g), refs), dx, bufs, dw)
 
         def inner(j, wkt, carry):
             dwk, dx, (bx, bg, bxc, bgc), dw = carry
@@ -461,8 +476,8 @@ def _scan_backward(x, w, in_rows, out_rows, kernel, g, dx0):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
 def _scan_conv(x, w, in_rows, out_rows, kernel, num_out):
-    acc0 = _zeros_after((num_out, w.shape[-1]), jnp.result_type(x, w), x)
-    return _scan_forward(x, w, in_rows, out_rows, kernel, acc0)
+    acc0 = _zeros_after((num_out, w.shape[-1]), acc_dtype(x), x)
+    return _scan_forward(x, w, in_rows, out_rows, kernel, acc0).astype(x.dtype)
 
 
 def _scan_conv_fwd(x, w, in_rows, out_rows, kernel, num_out):
@@ -472,8 +487,8 @@ def _scan_conv_fwd(x, w, in_rows, out_rows, kernel, num_out):
 
 def _scan_conv_bwd(num_out, res, g):
     x, w, in_rows, out_rows, kernel = res
-    dx, dw = _scan_backward(x, w, in_rows, out_rows, kernel, g, _zeros_after(x.shape, x.dtype, g))
-    return dx, dw, None, None, None
+    dx, dw = _scan_backward(x, w, in_rows, out_rows, kernel, g, _zeros_after(x.shape, acc_dtype(x), g))
+    return dx.astype(x.dtype), dw.astype(w.dtype), None, None, None
 
 
 _scan_conv.defvjp(_scan_conv_fwd, _scan_conv_bwd)
@@ -482,8 +497,8 @@ _scan_conv.defvjp(_scan_conv_fwd, _scan_conv_bwd)
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
 def _scan_subm(x, w, in_rows, out_rows, kernel, center):
     """Submanifold conv (output rows = input rows): centre tap dense, the rest from the rulebook."""
-    acc0 = jnp.dot(x, w[center], preferred_element_type=jnp.result_type(x, w))
-    return _scan_forward(x, w, in_rows, out_rows, kernel, acc0)
+    acc0 = jnp.dot(x, w[center].astype(x.dtype), preferred_element_type=acc_dtype(x))
+    return _scan_forward(x, w, in_rows, out_rows, kernel, acc0).astype(x.dtype)
 
 
 def _scan_subm_fwd(x, w, in_rows, out_rows, kernel, center):
@@ -494,11 +509,13 @@ def _scan_subm_fwd(x, w, in_rows, out_rows, kernel, center):
 def _scan_subm_bwd(center, res, g):
     x, w, in_rows, out_rows, kernel = res
     gx = g.astype(x.dtype)
-    dx0 = lax.dot_general(gx, w[center], (((1,), (1,)), ((), ()))).astype(x.dtype)
+    dt = acc_dtype(x)
+    dx0 = lax.dot_general(gx, w[center].astype(x.dtype), (((1,), (1,)), ((), ())),
+                          preferred_element_type=dt)
     dx, dw = _scan_backward(x, w, in_rows, out_rows, kernel, gx, dx0)
-    dwc = lax.dot_general(x, gx, (((0,), (0,)), ((), ())))
+    dwc = lax.dot_general(x, gx, (((0,), (0,)), ((), ())), preferred_element_type=dt)
     dw = dw.at[center].add(dwc.astype(dw.dtype))
-    return dx, dw, None, None, None
+    return dx.astype(x.dtype), dw.astype(w.dtype), None, None, None
 
 
 _scan_subm.defvjp(_scan_subm_fwd, _scan_subm_bwd)
@@ -584,15 +601,15 @@ def _group_sizes(k, tile: int, num_kernels: int):
 
 def _chunked_setup(x, w, in_rows, out_rows, kernel, num_out, chunk_bytes, grouped) -> _Chunks:
     t, tile = in_rows.shape
-    m = chunk_tiles(t, tile, w.shape[1], w.shape[2], jnp.dtype(jnp.result_type(x, w)).itemsize,
-                    chunk_bytes)
+    m = chunk_tiles(t, tile, w.shape[1], w.shape[2], jnp.dtype(x.dtype).itemsize, chunk_bytes)
     return _Chunks(in_rows, out_rows, kernel, x.shape[0], num_out, m, w.shape[0], grouped)
 
 
 def _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped):
     """acc0 + sum over chunks of scatter(gather(x, in) @ w[k], out)."""
     dt = acc0.dtype
-    x, w = jnp.asarray(x), jnp.asarray(w)
+    x = jnp.asarray(x)
+    w = jnp.asarray(w).astype(x.dtype)          # products in the compute dtype, sums in dt
     tile = in_rows.shape[1]
     chunks = _chunked_setup(x, w, in_rows, out_rows, kernel, acc0.shape[0], chunk_bytes, grouped)
     m = chunks.m
@@ -608,16 +625,26 @@ def _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped
         return _scatter_add_any(acc, orr.reshape(-1), y), None
 
     acc0 = vary_like(acc0, x, w, in_rows, out_rows, kernel)
-    acc, _ = lax.scan(body, acc0, jnp.arange(chunks.num_chunks, dtype=jnp.int32))
-    return acc
+    return _over_chunks(body, acc0, chunks.num_chunks)
+
+
+def _over_chunks(body, carry, num_chunks: int):
+    """``carry = body(carry, i)`` for every chunk ``i``; one chunk runs without a loop (no
+    while loop, no per-iteration predicate copy on accelerators)."""
+    if num_chunks == 1:
+        return body(carry, jnp.zeros((), jnp.int32))[0]
+    carry, _ = lax.scan(body, carry, jnp.arange(num_chunks, dtype=jnp.int32))
+    return carry
 
 
 def _chunked_backward(x, w, in_rows, out_rows, kernel, g, dx0, dw0, chunk_bytes, grouped):
     """(dx0, dw0) + the input and weight gradients of :func:`_chunked_forward`, recomputing
     each chunk's gathers."""
     tile = in_rows.shape[1]
-    x, w = jnp.asarray(x), jnp.asarray(w)
+    x = jnp.asarray(x)
+    w = jnp.asarray(w).astype(x.dtype)
     g = g.astype(x.dtype)
+    dt = dx0.dtype                               # the accumulation dtype (float32 for bf16)
     chunks = _chunked_setup(x, w, in_rows, out_rows, kernel, g.shape[0], chunk_bytes, grouped)
     m = chunks.m
 
@@ -629,31 +656,33 @@ def _chunked_backward(x, w, in_rows, out_rows, kernel, g, dx0, dw0, chunk_bytes,
         gg = _gather_any(g, orr.reshape(-1))                                     # [m * tile, D]
         if grouped:
             gs = _group_sizes(k, tile, w.shape[0])
-            _, vjp = jax.vjp(lambda xg, w: lax.ragged_dot(xg, w, gs), xg, w)
-            dxg, dwc = vjp(gg)
+            _, vjp = jax.vjp(lambda xg, w: lax.ragged_dot(xg, w, gs, preferred_element_type=dt),
+                             xg, w)
+            dxg, dwc = vjp(gg.astype(dt))
             dw = dw + dwc.astype(dw.dtype)
         else:
-            dxg = jnp.einsum("tnd,tcd->tnc", gg.reshape(m, tile, -1), w[k]).reshape(m * tile, -1)
-            dwk = jnp.einsum("tnc,tnd->tcd", xg.reshape(m, tile, -1), gg.reshape(m, tile, -1))
+            dxg = jnp.einsum("tnd,tcd->tnc", gg.reshape(m, tile, -1), w[k],
+                             preferred_element_type=dt).reshape(m * tile, -1)
+            dwk = jnp.einsum("tnc,tnd->tcd", xg.reshape(m, tile, -1), gg.reshape(m, tile, -1),
+                             preferred_element_type=dt)
             dw = dw.at[k].add(dwk.astype(dw.dtype))
         dx = _scatter_add_any(dx, rows_in, dxg.astype(dx.dtype))
         return (dx, dw), None
 
     carry = vary_like((dx0, dw0), x, w, in_rows, out_rows, kernel, g)
-    (dx, dw), _ = lax.scan(body, carry, jnp.arange(chunks.num_chunks, dtype=jnp.int32))
-    return dx, dw
+    return _over_chunks(body, carry, chunks.num_chunks)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
 def _chunked_conv(x, w, in_rows, out_rows, kernel, num_out, center, chunk_bytes, grouped):
     """Sparse conv of the chunked lowering; ``center >= 0``: submanifold (output rows = input
     rows), the centre tap applied densely first (the rulebook excludes it)."""
-    dt = jnp.result_type(x, w)
+    dt = acc_dtype(x)
     if center >= 0:
-        acc0 = jnp.dot(x, w[center], preferred_element_type=dt)
+        acc0 = jnp.dot(x, w[center].astype(x.dtype), preferred_element_type=dt)
     else:
         acc0 = _zeros_after((num_out, w.shape[-1]), dt, x)
-    return _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped)
+    return _chunked_forward(x, w, in_rows, out_rows, kernel, acc0, chunk_bytes, grouped).astype(x.dtype)
 
 
 def _chunked_conv_fwd(x, w, in_rows, out_rows, kernel, num_out, center, chunk_bytes, grouped):
@@ -664,15 +693,17 @@ def _chunked_conv_fwd(x, w, in_rows, out_rows, kernel, num_out, center, chunk_by
 def _chunked_conv_bwd(num_out, center, chunk_bytes, grouped, res, g):
     x, w, in_rows, out_rows, kernel = res
     gx = g.astype(x.dtype)
-    dw0 = _zeros_after(w.shape, w.dtype, gx)
+    dt = acc_dtype(x)                            # dx and dW accumulate in this dtype
+    dw0 = _zeros_after(w.shape, jnp.promote_types(w.dtype, dt), gx)
     if center >= 0:
-        dx0 = lax.dot_general(gx, w[center], (((1,), (1,)), ((), ()))).astype(x.dtype)
-        dwc = lax.dot_general(x, gx, (((0,), (0,)), ((), ())))
-        dw0 = dw0.at[center].set(dwc.astype(w.dtype))
+        dx0 = lax.dot_general(gx, w[center].astype(x.dtype), (((1,), (1,)), ((), ())),
+                              preferred_element_type=dt)
+        dwc = lax.dot_general(x, gx, (((0,), (0,)), ((), ())), preferred_element_type=dt)
+        dw0 = dw0.at[center].set(dwc.astype(dw0.dtype))
     else:
-        dx0 = _zeros_after(x.shape, x.dtype, gx)
+        dx0 = _zeros_after(x.shape, dt, gx)
     dx, dw = _chunked_backward(x, w, in_rows, out_rows, kernel, gx, dx0, dw0, chunk_bytes, grouped)
-    return dx, dw, None, None, None
+    return dx.astype(x.dtype), dw.astype(w.dtype), None, None, None
 
 
 _chunked_conv.defvjp(_chunked_conv_fwd, _chunked_conv_bwd)
@@ -680,12 +711,16 @@ _chunked_conv.defvjp(_chunked_conv_fwd, _chunked_conv_bwd)
 
 def _flat_conv(x, w, in_rows, out_rows, kernel, num_out):
     tile = in_rows.shape[1]
-    xp = _pad_rows(x, tile)
+    # bf16 inputs: the rounded values multiplied in float32 (exact products, float32 sums), so
+    # that autodiff's transposed products (dx, dW) sum in float32 too; a preferred float32
+    # result alone would leave them bfloat16 (dW error 3.5x one rounding, measured).
+    dt = acc_dtype(x)
+    xp = _pad_rows(x, tile).astype(dt)
     xg = xp[in_rows]                                        # [T, tile, C]
-    y = jnp.einsum("tnc,tcd->tnd", xg, w[kernel])           # [T, tile, D]
-    acc = jnp.zeros((num_out + tile, w.shape[-1]), y.dtype)
+    y = jnp.einsum("tnc,tcd->tnd", xg, w.astype(x.dtype).astype(dt)[kernel])
+    acc = jnp.zeros((num_out + tile, w.shape[-1]), dt)     # [T, tile, D] summed in dt
     acc = acc.at[out_rows.reshape(-1)].add(y.reshape(-1, y.shape[-1]))
-    return acc[:num_out]
+    return acc[:num_out].astype(x.dtype)
 
 
 def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: int,
@@ -702,7 +737,7 @@ def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: in
     kind = resolve_impl(impl)
     chunk_bytes = _check_chunk_bytes(chunk_bytes)
     if rulebook.in_rows.shape[0] == 0:
-        return jnp.zeros((num_out, weight.shape[-1]), jnp.result_type(x, weight))
+        return jnp.zeros((num_out, weight.shape[-1]), x.dtype)
     if kind != "flat":      # custom VJPs: dx and dW must come back typed as x and weight
         x, weight = vary_like((x, weight), x, weight, rulebook)
     args = (x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel, num_out)
@@ -740,7 +775,7 @@ def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, spec: KernelS
         out = _chunked_conv(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel,
                             x.shape[0], int(center), chunk_bytes, kind == "grouped")
     else:
-        out = jnp.dot(x, weight[center])
+        out = dense_matmul(x, weight[center])
         if weight.shape[0] > 1:
             out = out + sparse_conv(x, weight, rulebook, x.shape[0], impl=kind,
                                     chunk_bytes=chunk_bytes)
@@ -749,10 +784,17 @@ def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, spec: KernelS
     return out
 
 
+def dense_matmul(x: jax.Array, weight: jax.Array) -> jax.Array:
+    """``x @ weight`` in ``x``'s dtype: the weight cast to it, products summed in
+    :func:`acc_dtype` (float32 for bfloat16 inputs), the result rounded once."""
+    return jnp.dot(x, weight.astype(x.dtype), preferred_element_type=acc_dtype(x)).astype(x.dtype)
+
+
 def pointwise_conv(x: jax.Array, weight: jax.Array, bias: jax.Array | None = None) -> jax.Array:
-    """1x1x1 submanifold convolution: ``x @ weight`` (weight [C, D]) plus bias."""
-    out = jnp.dot(x, weight)
-    return out if bias is None else out + bias
+    """1x1x1 submanifold convolution: ``x @ weight`` (weight [C, D]) plus bias, in ``x``'s
+    dtype (:func:`dense_matmul`)."""
+    out = dense_matmul(x, weight)
+    return out if bias is None else out + bias.astype(out.dtype)
 
 
 def down_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_coarse: int,

@@ -58,7 +58,7 @@ class EvalSteps:
         self.num_classes, self.ignore_label = int(num_classes), int(ignore_label)
         self.mesh, self.vmapped = mesh, bool(vmapped)
         self.traces = 0
-        self._model = SFPNet(model_cfg)
+        self._model = SFPNet(model_cfg.for_devices(list(mesh.devices.flat)))
         # stacked entries are split over the mesh's ``entries`` axis (if any), like training
         self._entry_spec = entry_spec(mesh, vmapped)
         self.confusion = self._build_confusion_step()

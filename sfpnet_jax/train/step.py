@@ -23,7 +23,7 @@ from sfpnet_jax.train.losses import focal_loss_terms
 from sfpnet_jax.train.parallel import AXIS, entry_spec
 from sfpnet_jax.train.state import TrainState
 
-__all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_step", "make_train_step"]
+__all__ = ["LossAndGrads", "create_model", "for_mesh", "make_loss_and_grads", "make_grad_step", "make_train_step"]
 
 
 # shard_map's varying-manual-axes check: every value is typed by the mesh axes it varies over,
@@ -88,7 +88,10 @@ def make_loss_and_grads(model: SFPNet, loss_cfg: Any, ignore_label: int
         # the one psum below. Differentiated as replicated values instead, JAX would insert a
         # psum per use of each parameter inside the backward pass.
         params = vary_like(state.params, batch)
-        (loss_local, (_, n, logits, new_stats)), grads = jax.value_and_grad(global_loss, has_aux=True)(params)
+        # The backward's matmuls are traced here, outside the model's own precision scope.
+        with jax.default_matmul_precision(model.cfg.resolved_matmul_precision):
+            (loss_local, (_, n, logits, new_stats)), grads = jax.value_and_grad(
+                global_loss, has_aux=True)(params)
         grads = jax.lax.psum(grads, AXIS)
         loss = jax.lax.psum(loss_local, AXIS)
         return LossAndGrads(loss=loss, grads=grads, logits=logits, batch_stats=new_stats,
@@ -97,11 +100,19 @@ def make_loss_and_grads(model: SFPNet, loss_cfg: Any, ignore_label: int
     return loss_and_grads
 
 
+def for_mesh(model: SFPNet, mesh: Mesh) -> SFPNet:
+    """``model`` with its config's ``auto`` runtime choices (conv lowering, chunk bound) made
+    for the mesh's devices (:meth:`SFPNetConfig.for_devices`): the devices a step is lowered
+    for decide, not the process's default backend."""
+    cfg = model.cfg.for_devices(list(mesh.devices.flat))
+    return model if cfg == model.cfg else model.clone(cfg=cfg)
+
+
 def make_grad_step(model: SFPNet, loss_cfg: Any, ignore_label: int, mesh: Mesh):
     """``grad_step(state, batch, rng, switches) -> LossAndGrads``, jit-compiled: the loss and
     gradient part of :func:`make_train_step`'s step (same function), without the update.
     ``logits`` come back with a leading device axis ``[D, N, K]``; the rest is replicated."""
-    loss_and_grads = make_loss_and_grads(model, loss_cfg, ignore_label)
+    loss_and_grads = make_loss_and_grads(for_mesh(model, mesh), loss_cfg, ignore_label)
 
     def sharded(state, batch, rng, switches):
         batch = jax.tree_util.tree_map(lambda x: x[0], batch)
@@ -122,9 +133,10 @@ def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, sche
     With ``vmapped=True`` the state, switches and metrics carry a leading variant axis and all
     variants train side by side on the same batches (one compiled program); on a mesh with an
     ``entries`` axis the variants are split over it (each device trains its share).
-    Non-finite loss or gradients leave the state unchanged and report ``finite=0``.
+    Non-finite loss or gradients leave the state unchanged and report ``finite=0``. The
+    config's ``auto`` runtime choices are made for the mesh's devices (:func:`for_mesh`).
     """
-    loss_and_grads = make_loss_and_grads(model, loss_cfg, ignore_label)
+    loss_and_grads = make_loss_and_grads(for_mesh(model, mesh), loss_cfg, ignore_label)
 
     def device_step(state: TrainState, batch, rng, switches):
         out = loss_and_grads(state, batch, rng, switches)
