@@ -28,7 +28,7 @@ from sfpnet_jax.aot.hlo import count_launches
 from sfpnet_jax.aot.targets import Target, compile_only_devices, get_target
 
 __all__ = ["compile_report", "train_step_report", "eval_forward_report", "export_reports",
-           "target_mesh", "largest_batch"]
+           "target_mesh", "largest_batch", "train_step_on_device"]
 
 
 def target_mesh(target: str | Target) -> Mesh:
@@ -149,7 +149,7 @@ def export_reports(target: str, export_dir: str | pathlib.Path) -> list[dict]:
     sharding = jax.sharding.SingleDeviceSharding(devices[0])
     reports = []
     for bucket in meta["buckets"]:
-        file = root / bucket["program"]
+        file = root / bucket["file"]
         exp = jax_export.deserialize(bytearray(file.read_bytes()))
         row = {"program": f"export:{bucket['name']}", "target": target, "platform": platform,
                "exported_platforms": list(exp.platforms)}
@@ -174,3 +174,54 @@ def largest_batch(rows: Sequence[dict], memory_bytes: int) -> dict | None:
     base = p0 - slope * b0
     largest = int((memory_bytes - base) // slope) if slope > 0 else None
     return {"base_bytes": base, "bytes_per_frame": slope, "largest_batch": largest}
+
+
+def train_step_on_device(model_cfg, optimizer, schedule, loss_cfg, ignore_label: int, host_batch,
+                         *, steps: int = 5) -> dict:
+    """The same training step compiled for and run on this process's first device (a lent
+    GPU, say): the compiler's memory analysis and kernel count of the program it runs (as
+    :func:`train_step_report` predicts them without the device), the median step time after a
+    warm-up and the device's peak memory (``memory_stats()['peak_bytes_in_use']``)."""
+    from sfpnet_jax.model.sfpnet import Switches
+    from sfpnet_jax.sparse.devices import canonical_platform
+    from sfpnet_jax.train.parallel import make_mesh, replicate, shard_batch
+    from sfpnet_jax.train.state import create_train_state
+    from sfpnet_jax.train.step import create_model, for_mesh, make_train_step
+
+    mesh = make_mesh(1)
+    device = mesh.devices.flat[0]
+    model = create_model(model_cfg)
+    step = make_train_step(model, optimizer, schedule, loss_cfg, int(ignore_label), mesh)
+    state = create_train_state(model_cfg, optimizer, 0)
+    args = [state, shard_batch(host_batch, mesh), replicate(jax.random.PRNGKey(0), mesh),
+            replicate(Switches.full(model_cfg.focal_level), mesh)]
+    t0 = time.perf_counter()
+    compiled = step.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    ma = compiled.memory_analysis()
+    out: dict[str, Any] = {"program": "train_step", "device": str(device.device_kind),
+                           "platform": canonical_platform(device), "compile_s": compile_s}
+    for name in ("argument", "output", "alias", "temp"):
+        out[f"{name}_bytes"] = int(getattr(ma, f"{name}_size_in_bytes"))
+    out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] - out["alias_bytes"] + out["temp_bytes"]
+    if out["platform"] == "cuda":
+        lc = count_launches(compiled.as_text())
+        out["kernels"], out["loop_iterations"] = lc.kernels, lc.loop_iterations
+    times = []
+    state = args[0]
+    for i in range(steps + 1):
+        t0 = time.perf_counter()
+        state, metrics = compiled(state, *args[1:])
+        jax.block_until_ready(metrics)
+        if i:
+            times.append(time.perf_counter() - t0)
+    out["step_s_median"] = float(np.median(times)) if times else None
+    try:
+        stats = device.memory_stats() or {}
+    except Exception:  # noqa: BLE001 - CPUs report none
+        stats = {}
+    out["device_peak_bytes"] = stats.get("peak_bytes_in_use")
+    resolved = for_mesh(model, mesh).cfg
+    out.update(conv_impl=resolved.conv_impl, conv_chunk_bytes=resolved.conv_chunk_bytes,
+               compute_dtype=model_cfg.compute_dtype, remat=model_cfg.remat)
+    return out
