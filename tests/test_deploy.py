@@ -352,3 +352,35 @@ def test_export_and_predict_commands_write_the_checkpoints_files(tmp_path):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
     with pytest.raises(UserInputError, match=r"--exported takes the model from the export folder; drop --checkpoint"):
         predict.main([f"--exported={tmp_path / 'exp'}", f"--checkpoint={tmp_path / 'ck'}", f"--out={tmp_path / 'c'}"])
+
+
+@pytest.mark.parametrize("name,present,want", [
+    ("cpu", (), "cpu"), ("CPU", ("cpu",), "cpu"), ("tpu", ("tpu", "cpu"), "tpu"),
+    ("cuda", (), "cuda"), ("rocm", (), "rocm"),
+    ("gpu", ("cuda", "cpu"), "cuda"),      # jax.default_backend() on NVIDIA
+    ("gpu", ("cpu", "rocm"), "rocm"),      # ... and on AMD
+])
+def test_canonical_platform_names(name, present, want):
+    from sfpnet_jax.deploy.runtime import canonical_platform
+
+    assert canonical_platform(name, present) == want
+
+
+def test_platform_check_accepts_the_process_platform_by_canonical_name():
+    """The runtime compares the program's platforms with the process's canonical platform: on
+    NVIDIA ``jax.default_backend()`` says ``gpu``, the program ``cuda`` (issue 36, item 1)."""
+    from jax._src import xla_bridge
+
+    from sfpnet_jax.deploy.runtime import canonical_platform, check_platform, process_platform
+
+    program = ("cpu", "cuda")                       # what export_model writes by default
+    check_platform("b.jaxexport", program, canonical_platform("gpu", ("cuda", "cpu")))
+    check_platform("b.jaxexport", program, "cpu")
+    with pytest.raises(ExportError, match=r"b\.jaxexport: exported for cpu, cuda, this process runs on rocm"):
+        check_platform("b.jaxexport", program, canonical_platform("gpu", ("rocm",)))
+    with pytest.raises(ExportError, match=r"b\.jaxexport: exported for cpu, cuda, this process runs on tpu"):
+        check_platform("b.jaxexport", program, "tpu")
+    check_platform("b.jaxexport", ("cpu", "cuda", "tpu"), "tpu")
+    with pytest.raises(ExportError, match=r"platform 'gpu': none of cuda, rocm"):
+        canonical_platform("gpu", ("cpu",))
+    assert process_platform() == canonical_platform(jax.default_backend(), xla_bridge.backends()) == "cpu"

@@ -40,7 +40,8 @@ which ``experiments.export --precompile`` runs): ``aot/<bucket>-<key>.xla``."""
 _REQUIRED = ("format", "format_version", "class_names", "voxel_size", "point_range",
              "input_channels", "layout", "buckets")
 
-__all__ = ["ExportError", "Segmenter", "FORMAT", "FORMAT_VERSION", "META_FILE", "WEIGHTS_FILE"]
+__all__ = ["ExportError", "Segmenter", "FORMAT", "FORMAT_VERSION", "META_FILE", "WEIGHTS_FILE",
+           "canonical_platform", "process_platform", "check_platform"]
 
 
 class ExportError(UserInputError):
@@ -71,6 +72,43 @@ def _read_meta(root: pathlib.Path) -> dict:
     if missing:
         raise ExportError(f"{path}: missing field(s) {', '.join(missing)}")
     return meta
+
+
+_PLATFORM_ALIASES = {"gpu": ("cuda", "rocm", "oneapi")}
+"""JAX's platform aliases: ``jax.default_backend()`` says ``gpu`` on NVIDIA and AMD GPUs, while
+an exported program names the concrete platform it was lowered for (``cuda``, ``rocm``)."""
+
+
+def canonical_platform(name: str, present: Iterable[str] = ()) -> str:
+    """The concrete platform name of ``name`` as ``jax.export`` writes it (lower case; an alias
+    such as ``gpu`` becomes the first of its platforms among ``present``, the backends this
+    process has, as ``jax.export.default_export_platform`` does)."""
+    name = str(name).lower()
+    choices = _PLATFORM_ALIASES.get(name)
+    if choices is None:
+        return name
+    present = {str(p).lower() for p in present}
+    for p in choices:
+        if p in present:
+            return p
+    raise ExportError(f"platform {name!r}: none of {', '.join(choices)} among this process's "
+                      f"backends ({', '.join(sorted(present)) or 'none'})")
+
+
+def process_platform() -> str:
+    """The platform this process runs programs on, by JAX's canonical names (``cpu``, ``cuda``,
+    ``rocm``, ``tpu``): ``jax.export.default_export_platform()``, i.e. :func:`canonical_platform`
+    of ``jax.default_backend()`` among the process's backends."""
+    return str(jax.export.default_export_platform()).lower()
+
+
+def check_platform(file: pathlib.Path | str, program_platforms: Iterable[str], platform: str) -> None:
+    """:class:`ExportError` naming ``file`` unless the program holds a lowering for ``platform``
+    (a canonical name, :func:`process_platform`; ``jax.export`` lists canonical names too)."""
+    plats = [str(p).lower() for p in program_platforms]
+    if platform not in plats:
+        raise ExportError(f"{file}: exported for {', '.join(plats)}, this process runs on "
+                          f"{platform} (re-export with --platforms including {platform})")
 
 
 def _read_weights(root: pathlib.Path, meta: dict) -> list[np.ndarray]:
@@ -241,7 +279,7 @@ class Segmenter:
         if backend != "jax":
             raise ExportError(f"backend must be 'jax' or 'onnxruntime', got {backend!r}")
         _use_compile_cache(root, compile_cache)
-        backend = jax.default_backend()
+        backend = process_platform()          # "cuda" on NVIDIA, where default_backend() says "gpu"
         programs, shas, files = {}, {}, {}
         for entry in meta["buckets"]:
             file = root / str(entry.get("file", ""))
@@ -256,10 +294,7 @@ class Segmenter:
             except Exception as e:  # noqa: BLE001  (flatbuffer / MLIR errors of a corrupt file)
                 raise ExportError(f"{file}: not a readable jax.export program "
                                   f"({type(e).__name__}: {str(e)[:200]})") from None
-            plats = [p.lower() for p in exp.platforms]
-            if backend not in plats:
-                raise ExportError(f"{file}: exported for {', '.join(plats)}, this process runs "
-                                  f"on {backend}")
+            check_platform(file, exp.platforms, backend)
             programs[str(entry["name"])] = exp
             shas[str(entry["name"])] = hashlib.sha256(data).hexdigest()
             files[str(entry["name"])] = file
