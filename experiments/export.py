@@ -32,7 +32,9 @@ def define_flags(fv: flags.FlagValues) -> None:
     flags.DEFINE_string("scan_split", None, "split scanned to size the buckets (default: the "
                         "config's training split)", flag_values=fv)
     flags.DEFINE_integer("scan_frames", 64, "frames scanned (0: all)", flag_values=fv)
-    flags.DEFINE_list("platforms", ["cpu", "cuda"], "platforms to lower for", flag_values=fv)
+    flags.DEFINE_list("platforms", ["cpu", "cuda"], "platforms to lower for (every program holds "
+                      "all of them; a platform whose lowering fails is an error: --platforms=cpu "
+                      "for a CPU-only export)", flag_values=fv)
     flags.DEFINE_boolean("precompile", True, "compile every bucket for this machine: the "
                          "executables saved under OUT/aot (a later Segmenter start on the same "
                          "kind of machine loads them: no compile, no lowering) and JAX's compile "

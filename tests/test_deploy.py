@@ -93,8 +93,9 @@ def test_meta_and_platforms(exported):
     assert on_disk["input_channels"] == 4 and on_disk["voxel_size"] == VOXEL
     assert on_disk["point_range"] == list(RANGE) and on_disk["class_names"][0] == "c0"
     assert on_disk["model_config"]["layers"] == [8, 12, 16] and on_disk["versions"]["jax"] == jax.__version__
+    assert on_disk["platforms"] == ["cpu", "cuda"]        # asked for, and every program holds them
     for b in on_disk["buckets"]:
-        assert "cpu" in b["platforms"] and (out / b["file"]).stat().st_size == b["bytes"]
+        assert b["platforms"] == ["cpu", "cuda"] and (out / b["file"]).stat().st_size == b["bytes"]
 
 
 def test_exported_logits_equal_model_apply_in_every_bucket(exported):
@@ -384,3 +385,27 @@ def test_platform_check_accepts_the_process_platform_by_canonical_name():
     with pytest.raises(ExportError, match=r"platform 'gpu': none of cuda, rocm"):
         canonical_platform("gpu", ("cpu",))
     assert process_platform() == canonical_platform(jax.default_backend(), xla_bridge.backends()) == "cpu"
+
+
+def test_failed_accelerator_lowering_is_an_error_naming_it(monkeypatch):
+    """A platform whose lowering fails is an ExportError naming it and the cause, not a program
+    silently without it (issue 36, item 2); a CPU-only export is asked for explicitly."""
+    real = jax.export.export
+
+    def no_cuda(fn, *, platforms=None, **kw):
+        if platforms and "cuda" in platforms:
+            def fail(*_):
+                raise RuntimeError("MLIR translation rule for primitive 'gather' not found for platform cuda")
+            return fail
+        return real(fn, platforms=platforms, **kw)
+
+    monkeypatch.setattr(jax.export, "export", no_cuda)
+    variables = init_variables(CFG, 0)
+    layout = ex.layout_of(CFG, TILE)
+    prep = host.prepare(SMALL_FRAMES[0], layout, voxel_size=VOXEL, point_range=RANGE)
+    bucket = host.make_buckets([prep], [prep.voxels[0] + 64], layout)[0]
+    with pytest.raises(ExportError, match=r"bucket b0_\d+: lowering for cuda failed \(RuntimeError: MLIR "
+                       r"translation rule .* platform cuda\); for a CPU-only export ask for it: --platforms=cpu"):
+        ex.export_bucket(CFG, variables, layout, bucket)
+    data, plats = ex.export_bucket(CFG, variables, layout, bucket, platforms=("cpu",))
+    assert plats == ("cpu",) and jax.export.deserialize(bytearray(data)).platforms == ("cpu",)

@@ -40,7 +40,8 @@ import numpy as np
 
 from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, default_capacities, input_names,
                                     make_buckets)
-from sfpnet_jax.deploy.runtime import AOT_DIR, FORMAT, FORMAT_VERSION, META_FILE, WEIGHTS_FILE
+from sfpnet_jax.deploy.runtime import (AOT_DIR, FORMAT, FORMAT_VERSION, META_FILE, WEIGHTS_FILE,
+                                       ExportError)
 from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches
@@ -206,9 +207,12 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
 
     ``impl``: the conv lowering, one for all platforms or per platform (default
     :data:`DEFAULT_IMPL`; with different lowerings the program picks its branch by platform,
-    ``lax.platform_dependent``). Lowering for every platform of ``platforms`` is tried; where
-    that fails (no CUDA lowering available) the program holds ``cpu`` only."""
-    platforms = tuple(platforms)
+    ``lax.platform_dependent``). The program holds every platform of ``platforms`` or none: a
+    platform whose lowering fails is an :class:`ExportError` naming it and the cause (never a
+    program silently without it); ask for ``platforms=("cpu",)`` for a CPU-only program."""
+    platforms = tuple(str(p).lower() for p in platforms)
+    if not platforms:
+        raise UserInputError("platforms: at least one platform to lower for (cpu, cuda, rocm, tpu)")
     impl = DEFAULT_IMPL if impl is None else impl
     impls = {p: impl for p in platforms} if isinstance(impl, str) else {p: impl.get(p, "flat") for p in platforms}
     bad = sorted({v for v in impls.values() if v not in _IMPLS})
@@ -216,14 +220,28 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
         raise UserInputError(f"conv lowering must be one of {', '.join(_IMPLS)}, got {bad[0]!r}")
     _, arrays, treedef = weights_of(variables)
     specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket)
+
+    def lower(plats: tuple[str, ...]):
+        return jax.export.export(_program(cfg, treedef, layout, bucket, plats, impls),
+                                 platforms=plats)(*specs)
+
     try:
-        exp = jax.export.export(_program(cfg, treedef, layout, bucket, platforms, impls),
-                                platforms=platforms)(*specs)
-    except Exception:  # noqa: BLE001  (a platform's lowering is unavailable here)
-        if platforms == ("cpu",):
-            raise
-        exp = jax.export.export(_program(cfg, treedef, layout, bucket, ("cpu",), impls),
-                                platforms=("cpu",))(*specs)
+        exp = lower(platforms)
+    except Exception as e:  # noqa: BLE001  (which platform failed: each one lowered alone)
+        failed, cause = ", ".join(platforms), e
+        if len(platforms) > 1:
+            for p in platforms:
+                try:
+                    lower((p,))
+                except Exception as e_p:  # noqa: BLE001
+                    failed, cause = p, e_p
+                    break
+        if failed == "cpu":
+            raise                     # the CPU lowering is the reference: a bug, not a platform
+        hint = ("" if platforms == ("cpu",) else
+                "; for a CPU-only export ask for it: --platforms=cpu (platforms=('cpu',))")
+        raise ExportError(f"bucket {bucket.name}: lowering for {failed} failed ({type(cause).__name__}: "
+                          f"{str(cause).strip()[:400]}){hint}") from e
     return bytes(exp.serialize()), tuple(exp.platforms)
 
 
@@ -344,6 +362,7 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         "input_channels": int(cfg.input_c), "num_classes": int(cfg.classes),
         "layout": layout.to_json(), "input_names": input_names(layout),
         "conv_impl": impl if isinstance(impl, str) else dict(impl or DEFAULT_IMPL),
+        "platforms": [str(p).lower() for p in platforms],
         "formats": list(formats), "onnx_inputs": onnx_input_names(layout) if "onnx" in formats else None,
         "weights": weights, "buckets": entries,
         "bucket_rule": {"capacities": rule,

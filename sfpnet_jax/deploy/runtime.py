@@ -45,7 +45,8 @@ __all__ = ["ExportError", "Segmenter", "FORMAT", "FORMAT_VERSION", "META_FILE", 
 
 
 class ExportError(UserInputError):
-    """An export folder that cannot be loaded (missing, truncated, another format version)."""
+    """An export folder that cannot be loaded (missing, truncated, another format version), or
+    an export that cannot be written as asked (a platform's lowering failed)."""
 
 
 def _read_meta(root: pathlib.Path) -> dict:
