@@ -5,7 +5,8 @@
     python -m experiments.predict --exported=DIR [--dataset=NAME] --data_root=DIR --split=test --out DIR
 
 ``--exported``: an export folder (``experiments.export``) run by ``sfpnet_jax.deploy.Segmenter``
-(no model code, no checkpoint; the same files; TTA is not supported there).
+(no model code, no checkpoint; the same files; TTA is not supported there). Its saved
+executables (``aot/``) are loaded only with ``--trust_executables`` (they are unpickled).
 
 * SemanticKITTI / S.MID / synthetic: ``OUT/sequences/NN/predictions/XXXXXX.label`` (uint32 raw
   ids through the inverse learning map).
@@ -24,6 +25,7 @@ import numpy as np
 
 from experiments import common
 from sfpnet_jax.data import BadFrame, SkipLog
+from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.train.evaluator import predict_frames
 
 
@@ -41,6 +43,11 @@ def define_flags(fv: flags.FlagValues) -> None:
     flags.DEFINE_string("out", None, "output folder", required=True, flag_values=fv)
     flags.DEFINE_string("exported", None, "an export folder (experiments.export) to predict with, "
                         "instead of --workdir/--checkpoint/--official", flag_values=fv)
+    flags.DEFINE_boolean("trust_executables", False, "with --exported: load the folder's saved "
+                         "executables (aot/, checked against the sha256s in its meta.json); "
+                         "loading one unpickles it, which can run code: only for folders you "
+                         "trust (default: the programs only, nothing from the folder runs)",
+                         flag_values=fv)
 
 
 def _default_config(fv: flags.FlagValues) -> str:
@@ -58,7 +65,6 @@ def _default_config(fv: flags.FlagValues) -> str:
 def predict_exported(args) -> int:
     """The benchmark files of ``--exported=DIR`` (frames in order, host work overlapped)."""
     from sfpnet_jax.deploy import Segmenter
-    from sfpnet_jax.errors import UserInputError
 
     given = [f"--{k}" for k in ("workdir", "checkpoint", "official") if getattr(args, k)]
     if given:
@@ -66,7 +72,7 @@ def predict_exported(args) -> int:
     if args.tta != 1:
         raise UserInputError(f"--tta={args.tta}: an exported model predicts one vote (see docs/deploy.md)")
     config = common.experiment_config(args)
-    seg = Segmenter.load(args.exported)
+    seg = Segmenter.load(args.exported, trust_executables=args.trust_executables)
     info = common.dataset_info(config)
     if len(seg.class_names) != info.num_classes or seg.input_channels != info.num_input_channels:
         raise UserInputError(f"{args.exported}: exported for {len(seg.class_names)} classes and "
@@ -113,6 +119,8 @@ def main(argv=None) -> int:
     args = common.parse_command_line(argv, define_flags, doc=__doc__, default_config=_default_config)
     if args.exported:
         return predict_exported(args)
+    if args.trust_executables:
+        raise UserInputError("--trust_executables applies to --exported only")
     config, model_cfg, variables = common.model_and_config_from_flags(args)
     dataset = common.make_dataset(config, args.split)
     out = pathlib.Path(args.out)

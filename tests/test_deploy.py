@@ -2,6 +2,7 @@
 bucket, the export of the authors' checkpoint gives their logits, the Segmenter runtime imports
 no Flax, and bad exports / frames are one clear error each."""
 
+import hashlib
 import json
 import os
 import pathlib
@@ -212,6 +213,10 @@ def test_segmenter_in_a_fresh_process_imports_no_flax(exported, tmp_path):
         f"seg = Segmenter.load({str(out)!r})\n"
         f"labels = seg.segment(np.load({str(tmp_path / 'frame.npy')!r}))\n"
         f"np.save({str(tmp_path / 'labels.npy')!r}, labels)\n"
+        "import jax\n"
+        "print('CACHE', jax.config.jax_compilation_cache_dir)\n"      # default: left alone
+        f"Segmenter.load({str(out)!r}, compile_cache=True)\n"          # opt-in: the folder's
+        "print('OPTED', jax.config.jax_compilation_cache_dir)\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('flax', 'orbax', 'ml_collections', 'optax', 'grain')"
         " or m.startswith(('sfpnet_jax.model', 'sfpnet_jax.train', 'sfpnet_jax.sparse.nn', 'sfpnet_jax.sparse.batch'))]\n"
         "print('IMPORTED', bad)\n")
@@ -222,7 +227,7 @@ def test_segmenter_in_a_fresh_process_imports_no_flax(exported, tmp_path):
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "IMPORTED []" in r.stdout, r.stdout
-    assert any((out / "xla_cache").iterdir())       # the compiled program, for later starts
+    assert "CACHE None" in r.stdout and f"OPTED {out / 'xla_cache'}" in r.stdout, r.stdout
     np.testing.assert_array_equal(np.load(tmp_path / "labels.npy"), exported[3].segment(SMALL_FRAMES[0]))
 
 
@@ -244,13 +249,19 @@ def test_saved_executables_load_in_the_background_and_equal_the_program(exported
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("xla_cache", "aot"))
     # as the export's --precompile: a fresh process with the folder's own (empty) cache
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    code = "import sys; from sfpnet_jax.deploy import Segmenter; Segmenter.load(sys.argv[1]).warmup(save=True)"
+    code = ("import sys; from sfpnet_jax.deploy import Segmenter; "
+            "Segmenter.load(sys.argv[1], compile_cache=True).warmup(save=True)")
     r = subprocess.run([sys.executable, "-c", code, str(copy)], cwd=REPO, env=env, capture_output=True,
                        text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     files = sorted((copy / "aot").glob("*.xla"))
     assert [f.name.split("-")[0] for f in files] == sorted(b.name for b in seg.buckets)
-    loaded = Segmenter.load(copy)
+    recorded = json.loads((copy / "meta.json").read_text())["executables"]
+    assert sorted(recorded) == [f"aot/{f.name}" for f in files]
+    for f in files:
+        assert recorded[f"aot/{f.name}"]["sha256"] == hashlib.sha256(f.read_bytes()).hexdigest()
+    assert Segmenter.load(copy).compiled_from == {}         # untrusted: aot/ is not even read
+    loaded = Segmenter.load(copy, trust_executables=True)
     frames = [SMALL_FRAMES[0], LARGE_FRAMES[0]]
     for points in frames:
         prep, bucket, inputs = loaded.prepare(points)
@@ -259,9 +270,15 @@ def test_saved_executables_load_in_the_background_and_equal_the_program(exported
         np.testing.assert_allclose(got[0], want[0], rtol=1e-6, atol=1e-6)
         np.testing.assert_array_equal(got[1], want[1])
     assert loaded.compiled_from == {b.name: "aot" for b in seg.buckets}
-    # an unreadable executable: a warning naming it, then the program
+    # a replaced executable: an error naming it; one listed with its digest that does not load
+    # (another JAX build): a warning naming it, then the program
     files[0].write_bytes(b"not an executable")
-    fallback = Segmenter.load(copy)
+    with pytest.raises(ExportError, match=rf"{files[0].name}: sha256 .* \(replaced or corrupt\)"):
+        Segmenter.load(copy, trust_executables=True)
+    meta = json.loads((copy / "meta.json").read_text())
+    meta["executables"][f"aot/{files[0].name}"]["sha256"] = hashlib.sha256(b"not an executable").hexdigest()
+    (copy / "meta.json").write_text(json.dumps(meta))
+    fallback = Segmenter.load(copy, trust_executables=True)
     with pytest.warns(UserWarning, match=rf"{files[0].name}: compiled executable not loadable"):
         labels = fallback.segment(SMALL_FRAMES[0])
     np.testing.assert_array_equal(labels, seg.segment(SMALL_FRAMES[0]))
@@ -409,3 +426,53 @@ def test_failed_accelerator_lowering_is_an_error_naming_it(monkeypatch):
         ex.export_bucket(CFG, variables, layout, bucket)
     data, plats = ex.export_bucket(CFG, variables, layout, bucket, platforms=("cpu",))
     assert plats == ("cpu",) and jax.export.deserialize(bytearray(data)).platforms == ("cpu",)
+
+
+class _WritesAFile:
+    """Unpickled, opens (creates) ``path``: stands for code in a hostile executable file."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_saved_executables_run_nothing_unless_trusted_and_their_digest_matches(exported, tmp_path):
+    """Issue 38, item 1: an ``aot/*.xla`` is a pickle; the default load never reads it, and
+    ``trust_executables=True`` checks its sha256 against meta.json before unpickling."""
+    import pickle
+
+    from sfpnet_jax.deploy.runtime import _aot_file, _sha256
+
+    out, seg = exported[0], exported[3]
+    folder = tmp_path / "hub"
+    shutil.copytree(out, folder, ignore=shutil.ignore_patterns("xla_cache", "aot"))
+    marker = tmp_path / "marker"
+    first = min(seg.buckets, key=lambda b: b.voxels[0])
+    entry = next(b for b in json.loads((folder / "meta.json").read_text())["buckets"] if b["name"] == first.name)
+    evil = _aot_file(folder, first.name, _sha256((folder / entry["file"]).read_bytes()))
+    evil.parent.mkdir()
+    evil.write_bytes(pickle.dumps(_WritesAFile(marker)))
+
+    default = Segmenter.load(folder)             # the default path: nothing from the folder runs
+    np.testing.assert_array_equal(default.segment(SMALL_FRAMES[0]), seg.segment(SMALL_FRAMES[0]))
+    assert not marker.exists() and default.compiled_from == {first.name: "jit"}
+
+    with pytest.raises(ExportError, match=rf"{evil.name}: not listed with a sha256 in .*meta\.json"):
+        Segmenter.load(folder, trust_executables=True)
+    meta = json.loads((folder / "meta.json").read_text())
+    meta["executables"] = {f"aot/{evil.name}": {"bucket": first.name, "sha256": "0" * 64}}
+    (folder / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ExportError, match=rf"{evil.name}: sha256 [0-9a-f]{{16}}\.\.\., .*meta\.json records "
+                       r"0{16}\.\.\. \(replaced or corrupt\); not loaded"):
+        Segmenter.load(folder, trust_executables=True)
+    assert not marker.exists()                   # rejected before unpickling
+
+    # the check is what stands between the file and its code: trusted with its digest, it runs
+    meta["executables"][f"aot/{evil.name}"]["sha256"] = _sha256(evil.read_bytes())
+    (folder / "meta.json").write_text(json.dumps(meta))
+    trusted = Segmenter.load(folder, trust_executables=True)
+    with pytest.warns(UserWarning, match=rf"{evil.name}: compiled executable not loadable"):
+        trusted.segment(SMALL_FRAMES[0])
+    assert marker.exists()

@@ -383,7 +383,7 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     (out / META_FILE).write_text(json.dumps(meta, indent=1))
     if precompile:
         code = ("import sys; from sfpnet_jax.deploy import Segmenter; "
-                "print(Segmenter.load(sys.argv[1]).warmup(save=True))")
+                "print(Segmenter.load(sys.argv[1], compile_cache=True).warmup(save=True))")
         # the export folder's own cache (not one the calling process configured)
         env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
         r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True,

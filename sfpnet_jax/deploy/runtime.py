@@ -36,7 +36,9 @@ META_FILE = "meta.json"
 WEIGHTS_FILE = "weights.npz"
 AOT_DIR = "aot"
 """Compiled executables of the buckets for one kind of machine (``Segmenter.warmup(save=True)``,
-which ``experiments.export --precompile`` runs): ``aot/<bucket>-<key>.xla``."""
+which ``experiments.export --precompile`` runs): ``aot/<bucket>-<key>.xla``, each listed with its
+sha256 in ``meta.json["executables"]``. Loading one unpickles it (code runs), so
+``Segmenter.load`` reads them only with ``trust_executables=True``."""
 _REQUIRED = ("format", "format_version", "class_names", "voxel_size", "point_range",
              "input_channels", "layout", "buckets")
 
@@ -188,9 +190,32 @@ def _aot_file(root: pathlib.Path, name: str, program_sha: str) -> pathlib.Path:
     return root / AOT_DIR / f"{name}-{key}.xla"
 
 
-def _load_compiled(file: pathlib.Path, exp: Any) -> Any:
-    """The compiled executable saved in ``file`` for program ``exp`` (a ``jax.stages.Compiled``
-    taking ``exp``'s arguments positionally)."""
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _trusted_executable(root: pathlib.Path, meta: dict, file: pathlib.Path) -> bytes:
+    """The bytes of saved executable ``file``, checked against the sha256 that
+    ``meta.json["executables"]`` recorded when it was written (:class:`ExportError` naming the
+    file, before anything is unpickled, where it is not listed or differs)."""
+    rel = f"{AOT_DIR}/{file.name}"
+    entry = (meta.get("executables") or {}).get(rel)
+    if not isinstance(entry, dict) or not isinstance(entry.get("sha256"), str):
+        raise ExportError(f"{file}: not listed with a sha256 in {root / META_FILE} (an executable "
+                          "not written by warmup(save=True) of this export); not loaded: delete "
+                          f"{root / AOT_DIR} or load without trust_executables")
+    data = file.read_bytes()
+    got = _sha256(data)
+    if got != entry["sha256"]:
+        raise ExportError(f"{file}: sha256 {got[:16]}..., {root / META_FILE} records "
+                          f"{entry['sha256'][:16]}... (replaced or corrupt); not loaded")
+    return data
+
+
+def _load_compiled(data: bytes, exp: Any) -> Any:
+    """The compiled executable serialized in ``data`` for program ``exp`` (a
+    ``jax.stages.Compiled`` taking ``exp``'s arguments positionally). Unpickles ``data``: only
+    for bytes checked by :func:`_trusted_executable` (or just written by this process)."""
     from jax.experimental import serialize_executable  # noqa: PLC0415
 
     if b"lapack" in bytes(exp.mlir_module_serialized):   # LAPACK calls: register their handlers
@@ -199,12 +224,12 @@ def _load_compiled(file: pathlib.Path, exp: Any) -> Any:
     n = len(exp.in_avals)
     in_tree = jax.tree_util.tree_structure((tuple(range(n)), {}))
     out_tree = jax.tree_util.tree_structure(tuple(range(len(exp.out_avals))))
-    return serialize_executable.deserialize_and_load(file.read_bytes(), in_tree, out_tree)
+    return serialize_executable.deserialize_and_load(data, in_tree, out_tree)
 
 
 def _use_compile_cache(root: pathlib.Path, cache: str | bool) -> None:
-    """Point JAX's persistent compilation cache at ``root/xla_cache`` (or ``cache``) unless the
-    process configured one already."""
+    """Point JAX's persistent compilation cache (a process-wide setting) at ``root/xla_cache``
+    (or the folder ``cache``) unless ``cache`` is False or the process configured one already."""
     if cache is False or jax.config.jax_compilation_cache_dir:
         return
     folder = root / "xla_cache" if cache is True else pathlib.Path(cache)
@@ -234,7 +259,7 @@ class Segmenter:
         self._weights = tuple(weights)          # on the device once, leading arguments of every call
         self._calls = calls if calls is not None else {name: jax.jit(exp.call) for name, exp in programs.items()}
         self._program_sha: dict[str, str] = {}
-        self._aot_files: dict[str, pathlib.Path] = {}      # saved executables not yet submitted
+        self._aot_files: dict[str, tuple[pathlib.Path, bytes]] = {}   # checked, not yet submitted
         self._pending: dict[str, tuple[pathlib.Path, concurrent.futures.Future]] = {}
         self._loader: concurrent.futures.ThreadPoolExecutor | None = None
         self.load_seconds = 0.0
@@ -244,7 +269,8 @@ class Segmenter:
 
     @classmethod
     def load(cls, path: str | pathlib.Path, *, backend: str = "jax",
-             threads: int = 1, compile_cache: str | bool = True,
+             threads: int = 1, compile_cache: str | bool = False,
+             trust_executables: bool = False,
              allow_inexact_threads: bool = False) -> "Segmenter":
         """Read ``meta.json`` and deserialize every bucket's program (:class:`ExportError`
         naming the file when anything is missing, truncated or of another version).
@@ -256,16 +282,26 @@ class Segmenter:
         the jax program over 6 runs; 1 thread: 2.7e-7 every run; docs/deploy.md).
 
         ``compile_cache``: XLA compiles each bucket's program on its first call (tens of seconds
-        for the paper configuration); with ``True`` (default) the compiled programs are kept in
-        JAX's persistent compilation cache under ``DIR/xla_cache`` (where the process has not
-        configured its own cache), so later starts skip the compile; a path: that folder;
-        ``False``: no cache. :meth:`warmup` compiles every bucket ahead of the first frame.
+        for the paper configuration). ``False`` (default): the process's own JAX settings are
+        left alone (a cache the process configured is used as usual). ``True``: where the
+        process has configured no cache, point JAX's persistent compilation cache at
+        ``DIR/xla_cache`` (filled by the export's ``--precompile``), so later starts skip the
+        compile; a path: that folder. This sets the **process-wide**
+        ``jax_compilation_cache_dir``: every later compile of the process (the host
+        application's own too) lands there, so it is opt-in. :meth:`warmup` compiles every
+        bucket ahead of the first frame.
 
-        Where ``DIR/aot`` holds a bucket's executable compiled for this kind of machine
-        (:meth:`warmup` with ``save=True``, run by the export's ``--precompile``), a background
-        thread loads it while ``load`` reads the weights and during the first frame's host
-        work: no lowering, no cache lookup (the start-up cost of the program path). One that
-        does not load falls back to the program with a warning."""
+        ``trust_executables``: by default nothing in the folder is executed or unpickled (the
+        programs are ``jax.export`` serializations, the weights are read with
+        ``np.load(allow_pickle=False)``) and ``DIR/aot`` is ignored. With ``True``, where
+        ``DIR/aot`` holds a bucket's executable compiled for this kind of machine
+        (:meth:`warmup` with ``save=True``, run by the export's ``--precompile``), its sha256 is
+        checked against ``meta.json["executables"]`` (:class:`ExportError` on a mismatch or an
+        unlisted file, before it is read further) and a background thread loads it while
+        ``load`` reads the weights and during the first frame's host work: no lowering, no
+        cache lookup (the start-up cost of the program path). Loading one unpickles it, which
+        can run arbitrary code: trust only folders you made or got from someone you trust. One
+        that does not load falls back to the program with a warning."""
         t0 = time.perf_counter()
         root = pathlib.Path(path)
         meta = _read_meta(root)
@@ -297,14 +333,15 @@ class Segmenter:
                                   f"({type(e).__name__}: {str(e)[:200]})") from None
             check_platform(file, exp.platforms, backend)
             programs[str(entry["name"])] = exp
-            shas[str(entry["name"])] = hashlib.sha256(data).hexdigest()
+            shas[str(entry["name"])] = _sha256(data)
             files[str(entry["name"])] = file
         if not programs:
             raise ExportError(f"{root / META_FILE}: lists no buckets")
         seg = cls(root, meta, programs)
         seg._program_sha = shas
         # the saved executable loads on its thread while the weights are read and copied
-        seg._start_aot_loads()
+        if trust_executables:
+            seg._start_aot_loads()
         try:
             weights = _read_weights(root, meta)
             for name, exp in programs.items():         # every program takes the same weights
@@ -326,19 +363,20 @@ class Segmenter:
         """Load the saved executable of the smallest bucket (that of most frames) on a
         background thread now, the other buckets' after the first frame (:meth:`_finish`: a
         load would otherwise compete with that frame's run for the cores) or when a frame
-        needs one; :meth:`_call` waits for the one it needs."""
+        needs one; :meth:`_call` waits for the one it needs. Every file is checked against its
+        recorded sha256 first (:func:`_trusted_executable`), before any is unpickled."""
         for b in sorted(self.buckets, key=lambda b: b.voxels[0]):
             file = _aot_file(self.root, b.name, self._program_sha[b.name])
             if file.is_file():
-                self._aot_files[b.name] = file
+                self._aot_files[b.name] = (file, _trusted_executable(self.root, self.meta, file))
         if self._aot_files:
             self._loader = concurrent.futures.ThreadPoolExecutor(max_workers=1,
                                                                  thread_name_prefix="sfpnet-aot")
             self._submit_aot(next(iter(self._aot_files)))
 
     def _submit_aot(self, name: str) -> None:
-        file = self._aot_files.pop(name)
-        self._pending[name] = (file, self._loader.submit(_load_compiled, file, self._exported[name]))
+        file, data = self._aot_files.pop(name)
+        self._pending[name] = (file, self._loader.submit(_load_compiled, data, self._exported[name]))
 
     def _submit_remaining_aot(self) -> None:
         for name in list(self._aot_files):
@@ -369,10 +407,13 @@ class Segmenter:
         loads on the same kind of machine use instead of lowering the program. Each file is
         read back once to check it (an executable that JAX fetched from its compile cache does
         not serialize completely, measured with JAX 0.10.2: such a bucket gets no file and a
-        warning; the export clears the cache before precompiling for that reason)."""
+        warning; the export clears the cache before precompiling for that reason). The sha256 of
+        every file written is recorded in ``meta.json["executables"]`` (what
+        ``load(trust_executables=True)`` checks)."""
         from jax.experimental import serialize_executable  # noqa: PLC0415
 
         t0 = time.perf_counter()
+        saved: dict[str, dict] = {}
         for name, exp in self._exported.items():
             compiled = jax.jit(exp.call).lower(*exp.in_avals).compile()
             if not save:
@@ -383,7 +424,7 @@ class Segmenter:
             tmp = file.with_suffix(".tmp")
             tmp.write_bytes(blob)
             try:
-                _load_compiled(tmp, exp)
+                _load_compiled(blob, exp)
             except Exception as e:  # noqa: BLE001
                 tmp.unlink()
                 warnings.warn(f"bucket {name}: its compiled executable does not load back "
@@ -391,7 +432,23 @@ class Segmenter:
                               stacklevel=2)
                 continue
             tmp.replace(file)
+            saved[f"{AOT_DIR}/{file.name}"] = {"bucket": name, "sha256": _sha256(blob),
+                                               "bytes": len(blob)}
+        if saved:
+            self._record_executables(saved)
         return time.perf_counter() - t0
+
+    def _record_executables(self, saved: dict[str, dict]) -> None:
+        """Add ``saved`` (``aot/<file>`` -> bucket, sha256, bytes) to ``meta.json["executables"]``
+        (entries whose file is gone are dropped), written to a temporary file and renamed."""
+        path = self.root / META_FILE
+        meta = _read_meta(self.root)
+        old = meta.get("executables") if isinstance(meta.get("executables"), dict) else {}
+        meta["executables"] = {**{k: v for k, v in old.items() if (self.root / k).is_file()}, **saved}
+        tmp = path.with_name(f".{META_FILE}.tmp")
+        tmp.write_text(json.dumps(meta, indent=1))
+        tmp.replace(path)
+        self.meta = meta
 
     @classmethod
     def _load_onnx(cls, root: pathlib.Path, meta: dict, threads: int | None) -> "Segmenter":
