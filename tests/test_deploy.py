@@ -56,18 +56,23 @@ def _randomized(variables, seed=3):
     return {"params": variables["params"], "batch_stats": stats}
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    out = tmp_path_factory.mktemp("export")
-    variables = _randomized(init_variables(CFG, 0))
+def _export_kwargs() -> dict:
+    """The fixture's export arguments (two buckets: the small and the large frames)."""
     layout = ex.layout_of(CFG, TILE)
     scanned = [host.prepare(f, layout, voxel_size=VOXEL, point_range=RANGE, where=f"scan{i}")
                for i, f in enumerate(SMALL_FRAMES + LARGE_FRAMES)]
     small = max(p.voxels[0] for p in scanned[:2])
     large = max(p.voxels[0] for p in scanned[2:])
-    meta = ex.export_model(out, CFG, variables, scanned=scanned, voxel_size=VOXEL, point_range=RANGE,
-                           class_names=[f"c{i}" for i in range(5)], tile=TILE,
-                           capacities=[small + 64, large + 256], source="test", log=lambda *_: None)
+    return dict(scanned=scanned, voxel_size=VOXEL, point_range=RANGE,
+                class_names=[f"c{i}" for i in range(5)], tile=TILE,
+                capacities=[small + 64, large + 256], source="test", log=lambda *_: None)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    out = tmp_path_factory.mktemp("export")
+    variables = _randomized(init_variables(CFG, 0))
+    meta = ex.export_model(out, CFG, variables, **_export_kwargs())
     return out, variables, meta, Segmenter.load(out)
 
 
@@ -174,7 +179,7 @@ def test_bad_export_folders(exported, tmp_path):
     meta = json.loads((bad / "meta.json").read_text())
     meta["format_version"] = 0
     (bad / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(ExportError, match=r"old/meta\.json: format version 0, this runtime reads version 1 and 2"):
+    with pytest.raises(ExportError, match=r"old/meta\.json: format version 0, this runtime reads version 1, 2 and 3"):
         Segmenter.load(bad)
     cut = tmp_path / "cut"
     shutil.copytree(out, cut)
@@ -183,7 +188,8 @@ def test_bad_export_folders(exported, tmp_path):
     with pytest.raises(ExportError, match=r"cut/bucket_1\.jaxexport: \d+ bytes, .* says \d+ \(truncated"):
         Segmenter.load(cut)
     meta = json.loads((cut / "meta.json").read_text())
-    del meta["buckets"][1]["bytes"]
+    meta["format_version"] = 2                 # a folder of before the digests: size only
+    del meta["buckets"][1]["bytes"], meta["buckets"][1]["sha256"]
     (cut / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ExportError, match=r"cut/bucket_1\.jaxexport: not a readable jax\.export program"):
         Segmenter.load(cut)
@@ -476,3 +482,105 @@ def test_saved_executables_run_nothing_unless_trusted_and_their_digest_matches(e
     with pytest.warns(UserWarning, match=rf"{evil.name}: compiled executable not loadable"):
         trusted.segment(SMALL_FRAMES[0])
     assert marker.exists()
+
+
+def _meta_only(exported, tmp_path, name, edit) -> pathlib.Path:
+    """A folder holding only the fixture's meta.json, changed by ``edit(meta)`` (the fields are
+    checked before any other file is read)."""
+    folder = tmp_path / name
+    folder.mkdir()
+    meta = json.loads((exported[0] / "meta.json").read_text())
+    edit(meta)
+    (folder / "meta.json").write_text(json.dumps(meta))
+    return folder
+
+
+@pytest.mark.parametrize("edit,match", [
+    (lambda m: m["layout"].update(kernels=5), r"field layout: not an input layout \(TypeError"),
+    (lambda m: m["layout"].pop("tile"), r"field layout: not an input layout \(KeyError"),
+    (lambda m: m["buckets"][0].update(voxels="many"), r"field buckets\[0\]: not a bucket \(ValueError"),
+    (lambda m: m["buckets"][1].pop("tiles"), r"field buckets\[1\]: not a bucket \(KeyError"),
+    (lambda m: m["buckets"][1]["tiles"].pop(), r"field buckets\[1\]: 3 levels and \d+ rulebooks, the layout has 3 and"),
+    (lambda m: m.update(buckets={"b0": {}}), r"field buckets: expected a non-empty list"),
+    (lambda m: m["buckets"].__setitem__(0, "bucket_0.jaxexport"), r"field buckets\[0\]: expected an object, got str"),
+    (lambda m: m["buckets"][0].update(bytes="1k"), r"field buckets\[0\]\.bytes: expected an integer"),
+    (lambda m: m["buckets"][0].pop("sha256"), r"field buckets\[0\]\.sha256: expected 64 hex digits, got None"),
+    (lambda m: m["weights"].update(keys=3), r"field weights\.keys: expected a list of array names"),
+    (lambda m: m["weights"].update(bytes=None), r"field weights\.bytes: expected an integer, got None"),
+    (lambda m: m.update(class_names="c0 c1"), r"field class_names: expected a non-empty list of strings"),
+    (lambda m: m.update(voxel_size="0.25"), r"field voxel_size: expected a positive number"),
+    (lambda m: m.update(point_range=[0, 1]), r"field point_range: expected null or 6 numbers"),
+    (lambda m: m.update(executables=[]), r"field executables: expected an object, got list"),
+])
+def test_wrong_nested_meta_fields_are_export_errors(exported, tmp_path, edit, match):
+    """Issue 38, item 7: a valid meta.json with a wrong nested field names the file and the
+    field (before: KeyError / TypeError / ValueError from inside the runtime)."""
+    folder = _meta_only(exported, tmp_path, "m", edit)
+    with pytest.raises(ExportError, match=r"m/meta\.json: " + match):
+        Segmenter.load(folder)
+
+
+def test_program_digests_are_checked_on_load(exported, tmp_path):
+    """A program changed in place (same size) is an ExportError naming it (issue 38, item 7)."""
+    folder = tmp_path / "flip"
+    shutil.copytree(exported[0], folder, ignore=shutil.ignore_patterns("xla_cache", "aot"))
+    meta = json.loads((folder / "meta.json").read_text())
+    assert all(len(b["sha256"]) == 64 for b in meta["buckets"]) and len(meta["weights"]["sha256"]) == 64
+    data = bytearray((folder / "bucket_1.jaxexport").read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (folder / "bucket_1.jaxexport").write_bytes(bytes(data))
+    with pytest.raises(ExportError, match=r"flip/bucket_1\.jaxexport: sha256 [0-9a-f]{16}\.\.\., .*meta\.json "
+                       r"records [0-9a-f]{16}\.\.\. \(corrupt or replaced\)"):
+        Segmenter.load(folder)
+
+
+def _tree(folder: pathlib.Path) -> dict:
+    return {str(f.relative_to(folder)): hashlib.sha256(f.read_bytes()).hexdigest()
+            for f in sorted(folder.rglob("*")) if f.is_file()}
+
+
+@pytest.mark.parametrize("interrupt", [RuntimeError("disk full"), KeyboardInterrupt()])
+def test_an_interrupted_export_leaves_no_folder_and_the_old_one_intact(exported, tmp_path, monkeypatch,
+                                                                       interrupt):
+    """Issue 38, item 7: the export is written to a temporary sibling and renamed at the end.
+    A write that fails after the weights (the first bucket's program) leaves no target folder, no
+    temporary one, and an earlier export at the target unchanged and loadable."""
+    def fails(*_, **__):
+        raise interrupt
+
+    monkeypatch.setattr(ex, "export_bucket", fails)
+    variables = exported[1]
+    fresh = tmp_path / "new"
+    with pytest.raises(type(interrupt)):
+        ex.export_model(fresh, CFG, variables, **_export_kwargs())
+    assert not fresh.exists() and sorted(p.name for p in tmp_path.iterdir()) == []
+
+    old = tmp_path / "old"
+    shutil.copytree(exported[0], old, ignore=shutil.ignore_patterns("xla_cache", "aot"))
+    before = _tree(old)
+    with pytest.raises(type(interrupt)):
+        ex.export_model(old, CFG, variables, **_export_kwargs())
+    assert _tree(old) == before and sorted(p.name for p in tmp_path.iterdir()) == ["old"]
+    Segmenter.load(old)
+
+
+def test_export_replaces_an_earlier_export_as_a_whole(exported, tmp_path, monkeypatch):
+    """A finished export takes the target's place (stale files of the earlier one go with it); a
+    non-empty folder that is not an export is refused, not overwritten."""
+    out = exported[0]
+    programs = {b["name"]: (out / b["file"]).read_bytes() for b in exported[2]["buckets"]}
+    monkeypatch.setattr(ex, "export_bucket", lambda cfg, v, layout, b, **_: (programs[b.name], ("cpu", "cuda")))
+    old = tmp_path / "old"
+    shutil.copytree(out, old, ignore=shutil.ignore_patterns("xla_cache", "aot"))
+    (old / "aot").mkdir()
+    (old / "aot" / "stale.xla").write_bytes(b"from the earlier export")
+    meta = ex.export_model(old, CFG, exported[1], **_export_kwargs())
+    assert not (old / "aot").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["old"]
+    on_disk = json.loads((old / "meta.json").read_text())
+    assert on_disk["buckets"] == meta["buckets"] and on_disk["created"] == meta["created"]
+    Segmenter.load(old)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(UserInputError, match=r"mine: a non-empty folder that is not an export \(no meta\.json\)"):
+        ex.export_model(tmp_path / "mine", CFG, exported[1], **_export_kwargs())
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import hashlib
 import json
 import pathlib
 import os
@@ -32,6 +33,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import uuid
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import jax
@@ -285,6 +287,14 @@ def onnx_input_names(layout: Layout) -> list[str]:
     return [n.replace("/", "_") for n in input_names(layout)]
 
 
+def _file_sha256(path: pathlib.Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 24), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def _versions() -> dict:
     import flax  # noqa: PLC0415  (export side only)
     import jaxlib  # noqa: PLC0415
@@ -318,14 +328,77 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     (``Segmenter.warmup(save=True)``), saving the executables under ``out/aot`` (a later start
     on the same kind of machine and JAX version loads them: no compile, no lowering) and filling
     ``out/xla_cache`` (JAX's persistent compilation cache, the fallback).
+
+    Everything is written into a temporary sibling folder (``.<out>.partial-*``) that is renamed
+    to ``out`` at the end, so an export that fails or is interrupted leaves no folder that looks
+    complete, and an earlier export at ``out`` stays intact until the new one is whole (``out``
+    must be missing, empty or an export folder: it is replaced as a whole).
     Returns the meta dict written."""
     if len(class_names) != cfg.classes:
         raise UserInputError(f"{len(class_names)} class names for a model with {cfg.classes} classes")
     layout = layout_of(cfg, tile)
     out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for derived in (AOT_DIR, "xla_cache"):        # compiled from the programs replaced here
-        shutil.rmtree(out / derived, ignore_errors=True)
+    _check_target(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # a sibling (same file system: the final rename is atomic); mkdir, not mkdtemp, so that the
+    # folder gets the umask's permissions rather than 0700
+    work = out.with_name(f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    work.mkdir()
+    try:
+        meta = _write_export(work, out, cfg, variables, layout, scanned=scanned,
+                             voxel_size=voxel_size, point_range=point_range,
+                             class_names=class_names, capacities=capacities, platforms=platforms,
+                             impl=impl, formats=formats, ignore_label=ignore_label,
+                             label_maps=label_maps, source=source, dataset=dataset,
+                             scan_note=scan_note, model_config=model_config,
+                             precompile=precompile, log=log)
+        _replace_folder(work, out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return meta
+
+
+def _check_target(out: pathlib.Path) -> None:
+    """:class:`UserInputError` unless ``out`` is missing, an empty folder or an export folder
+    (what :func:`export_model` may replace as a whole)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise UserInputError(f"{out}: exists and is not a folder; choose another output folder")
+    if any(out.iterdir()) and not (out / META_FILE).is_file():
+        raise UserInputError(f"{out}: a non-empty folder that is not an export (no {META_FILE}); "
+                             "the export replaces its output folder as a whole: choose a new one "
+                             "or empty it")
+
+
+def _replace_folder(work: pathlib.Path, out: pathlib.Path) -> None:
+    """Move the finished export ``work`` to ``out``: renamed into place, an earlier folder at
+    ``out`` renamed aside first (and put back if the rename fails) and then deleted."""
+    old = None
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        shutil.rmtree(old, ignore_errors=True)
+        out.rename(old)
+    try:
+        work.rename(out)
+    except BaseException:
+        if old is not None:
+            old.rename(out)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
+                  variables: Mapping[str, Any], layout: Layout, *, scanned: Sequence[Prepared],
+                  voxel_size: float, point_range: Sequence[float] | None,
+                  class_names: Sequence[str], capacities: Sequence[int] | None,
+                  platforms: Sequence[str], impl: str | Mapping[str, str] | None,
+                  formats: Sequence[str], ignore_label: int, label_maps: Mapping[str, Any] | None,
+                  source: str, dataset: str, scan_note: str,
+                  model_config: Mapping[str, Any] | None, precompile: bool, log) -> dict:
+    """The files of :func:`export_model`, written into ``work`` (named as ``out`` in the log)."""
     rule = "given by --capacities"
     if not capacities:
         capacities = default_capacities([p.voxels[0] for p in scanned])
@@ -334,9 +407,10 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     buckets = make_buckets(scanned, capacities, layout)
     names, arrays, _ = weights_of(variables)
     keys = [f"w{i:04d}" for i in range(len(arrays))]
-    with open(out / WEIGHTS_FILE, "wb") as f:     # uncompressed: read back with one np.load
+    with open(work / WEIGHTS_FILE, "wb") as f:    # uncompressed: read back with one np.load
         np.savez(f, **{k: _storable(a) for k, a in zip(keys, arrays)})
-    weights = {"file": WEIGHTS_FILE, "bytes": (out / WEIGHTS_FILE).stat().st_size,
+    weights = {"file": WEIGHTS_FILE, "bytes": (work / WEIGHTS_FILE).stat().st_size,
+               "sha256": _file_sha256(work / WEIGHTS_FILE),
                "arrays": len(arrays), "keys": keys, "names": names,
                "shapes": [list(a.shape) for a in arrays], "dtypes": [str(a.dtype) for a in arrays]}
     log(f"wrote {len(arrays)} weight arrays -> {out / WEIGHTS_FILE} ({weights['bytes'] / 2**20:.1f} MiB)")
@@ -344,12 +418,14 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     for i, b in enumerate(buckets):
         data, plats = export_bucket(cfg, variables, layout, b, platforms=platforms, impl=impl)
         name = f"bucket_{i}.jaxexport"
-        (out / name).write_bytes(data)
-        entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data)})
+        (work / name).write_bytes(data)
+        entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data),
+                        "sha256": hashlib.sha256(data).hexdigest()})
         if "onnx" in formats:
             onnx = export_onnx(cfg, variables, layout, b)
-            (out / f"bucket_{i}.onnx").write_bytes(onnx)
-            entries[-1].update(onnx_file=f"bucket_{i}.onnx", onnx_bytes=len(onnx))
+            (work / f"bucket_{i}.onnx").write_bytes(onnx)
+            entries[-1].update(onnx_file=f"bucket_{i}.onnx", onnx_bytes=len(onnx),
+                               onnx_sha256=hashlib.sha256(onnx).hexdigest())
             log(f"exported bucket {b.name} as ONNX -> {out / f'bucket_{i}.onnx'} ({len(onnx) / 2**20:.1f} MiB)")
         log(f"exported bucket {b.name}: {b.voxels[0]} voxels, {b.points} points -> {out / name} "
             f"({len(data) / 2**20:.1f} MiB, platforms {', '.join(plats)})")
@@ -380,19 +456,20 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         "model_config": dict(model_config or dataclasses.asdict(cfg)),
         "source": source, "versions": _versions(),
     }
-    (out / META_FILE).write_text(json.dumps(meta, indent=1))
+    (work / META_FILE).write_text(json.dumps(meta, indent=1))
     if precompile:
         code = ("import sys; from sfpnet_jax.deploy import Segmenter; "
                 "print(Segmenter.load(sys.argv[1], compile_cache=True).warmup(save=True))")
         # the export folder's own cache (not one the calling process configured)
         env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-        r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True,
+        r = subprocess.run([sys.executable, "-c", code, str(work)], capture_output=True, text=True,
                            env=env)
         if r.returncode:
             raise RuntimeError(f"precompiling {out} failed:\n{r.stderr[-3000:]}")
-        saved = sorted((out / AOT_DIR).glob("*.xla"))
+        saved = sorted((work / AOT_DIR).glob("*.xla"))
         log(f"compiled {len(buckets)} bucket(s) in {float(r.stdout.split()[-1]):.1f} s: "
             f"{len(saved)} executable(s) saved under {out / AOT_DIR}, cache {out / 'xla_cache'}"
             + (f"\n{r.stderr.strip()[-1000:]}" if len(saved) < len(buckets) else ""))
+        meta = json.loads((work / META_FILE).read_text())     # + the executables' digests
     return meta
 

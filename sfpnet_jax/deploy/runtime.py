@@ -28,10 +28,12 @@ from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, choose_bucket, pac
 from sfpnet_jax.errors import UserInputError
 
 FORMAT = "sfpnet-jax-export"
-FORMAT_VERSION = 2
-READS_VERSIONS = (1, 2)
-"""Version 2: the weights are arguments of every program, stored once in ``weights.npz``;
-version 1 (still read): the weights are constants inside each program."""
+FORMAT_VERSION = 3
+READS_VERSIONS = (1, 2, 3)
+"""Version 3: ``meta.json`` records the sha256 of every program (checked on load), of the
+weights and of the ONNX models; version 2 (still read): the weights are arguments of every
+program, stored once in ``weights.npz``; version 1 (still read): the weights are constants
+inside each program."""
 META_FILE = "meta.json"
 WEIGHTS_FILE = "weights.npz"
 AOT_DIR = "aot"
@@ -65,16 +67,99 @@ def _read_meta(root: pathlib.Path) -> dict:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ExportError(f"{path}: not an SFPNet export (format {meta.get('format') if isinstance(meta, dict) else None!r}, "
                           f"expected {FORMAT!r})")
-    if meta.get("format_version") not in READS_VERSIONS:
-        raise ExportError(f"{path}: format version {meta.get('format_version')!r}, this runtime reads "
-                          f"version {' and '.join(map(str, READS_VERSIONS))}; re-export the model "
-                          "with this package")
-    if meta["format_version"] >= 2 and not isinstance(meta.get("weights"), dict):
-        raise ExportError(f"{path}: missing field weights (format version {meta['format_version']})")
+    version = meta.get("format_version")
+    if isinstance(version, bool) or version not in READS_VERSIONS:
+        raise ExportError(f"{path}: format version {version!r}, this runtime reads version "
+                          f"{', '.join(map(str, READS_VERSIONS[:-1]))} and {READS_VERSIONS[-1]}; "
+                          "re-export the model with this package")
+    if version >= 2 and not isinstance(meta.get("weights"), dict):
+        raise ExportError(f"{path}: missing field weights (format version {version})")
     missing = [k for k in _REQUIRED if k not in meta]
     if missing:
         raise ExportError(f"{path}: missing field(s) {', '.join(missing)}")
+    _check_fields(path, meta)
     return meta
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _is_sha256(x: Any) -> bool:
+    return isinstance(x, str) and len(x) == 64 and all(c in "0123456789abcdef" for c in x)
+
+
+def _check_fields(path: pathlib.Path, meta: dict) -> None:
+    """:class:`ExportError` naming ``path`` and the field (``buckets[1].voxels``) where a
+    nested field of ``meta`` has the wrong type or shape, instead of a ``KeyError`` or
+    ``TypeError`` from deep inside the runtime."""
+
+    def bad(field: str, why: str) -> ExportError:
+        return ExportError(f"{path}: field {field}: {why}")
+
+    names = meta["class_names"]
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise bad("class_names", "expected a non-empty list of strings")
+    if not _is_number(meta["voxel_size"]) or not meta["voxel_size"] > 0:
+        raise bad("voxel_size", f"expected a positive number, got {meta['voxel_size']!r}")
+    pr = meta["point_range"]
+    if pr is not None and not (isinstance(pr, list) and len(pr) == 6 and all(map(_is_number, pr))):
+        raise bad("point_range", f"expected null or 6 numbers, got {pr!r}")
+    if not _is_int(meta["input_channels"]) or meta["input_channels"] < 3:
+        raise bad("input_channels", f"expected an integer >= 3 (xyz first), got {meta['input_channels']!r}")
+    try:
+        layout = Layout.from_json(meta["layout"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise bad("layout", f"not an input layout ({type(e).__name__}: {e})") from None
+    buckets = meta["buckets"]
+    if not isinstance(buckets, list) or not buckets:
+        raise bad("buckets", "expected a non-empty list")
+    digests = meta["format_version"] >= 3
+    for i, entry in enumerate(buckets):
+        where = f"buckets[{i}]"
+        if not isinstance(entry, dict):
+            raise bad(where, f"expected an object, got {type(entry).__name__}")
+        try:
+            b = Bucket.from_json(entry)
+        except (KeyError, TypeError, ValueError) as e:
+            raise bad(where, f"not a bucket ({type(e).__name__}: {e})") from None
+        if len(b.voxels) != layout.num_levels or len(b.tiles) != len(layout.rulebook_names()):
+            raise bad(where, f"{len(b.voxels)} levels and {len(b.tiles)} rulebooks, the layout has "
+                      f"{layout.num_levels} and {len(layout.rulebook_names())}")
+        if min(b.voxels + b.tiles + (b.points,)) < 1:
+            raise bad(where, "capacities must be positive")
+        if "file" in entry and not isinstance(entry["file"], str):
+            raise bad(f"{where}.file", f"expected a file name, got {entry['file']!r}")
+        if "bytes" in entry and not _is_int(entry["bytes"]):
+            raise bad(f"{where}.bytes", f"expected an integer, got {entry['bytes']!r}")
+        if "sha256" in entry or digests:
+            if not _is_sha256(entry.get("sha256")):
+                raise bad(f"{where}.sha256", f"expected 64 hex digits, got {entry.get('sha256')!r}")
+        if "onnx_file" in entry and not isinstance(entry["onnx_file"], str):
+            raise bad(f"{where}.onnx_file", f"expected a file name, got {entry['onnx_file']!r}")
+    weights = meta.get("weights")
+    if weights is not None:
+        if not isinstance(weights, dict):
+            raise bad("weights", f"expected an object, got {type(weights).__name__}")
+        if "file" in weights and not isinstance(weights["file"], str):
+            raise bad("weights.file", f"expected a file name, got {weights['file']!r}")
+        for key in ("bytes", "arrays"):
+            if key in weights and not _is_int(weights[key]):
+                raise bad(f"weights.{key}", f"expected an integer, got {weights[key]!r}")
+        keys = weights.get("keys")
+        if keys is not None and not (isinstance(keys, list) and all(isinstance(k, str) for k in keys)):
+            raise bad("weights.keys", "expected a list of array names")
+    executables = meta.get("executables")
+    if executables is not None:
+        if not isinstance(executables, dict):
+            raise bad("executables", f"expected an object, got {type(executables).__name__}")
+        for name, entry in executables.items():
+            if not isinstance(entry, dict) or not _is_sha256(entry.get("sha256")):
+                raise bad(f"executables[{name!r}]", "expected an object with a sha256 of 64 hex digits")
 
 
 _PLATFORM_ALIASES = {"gpu": ("cuda", "rocm", "oneapi")}
@@ -326,6 +411,10 @@ class Segmenter:
             if "bytes" in entry and len(data) != int(entry["bytes"]):
                 raise ExportError(f"{file}: {len(data)} bytes, {root / META_FILE} says "
                                   f"{entry['bytes']} (truncated or replaced)")
+            sha = _sha256(data)
+            if "sha256" in entry and sha != entry["sha256"]:
+                raise ExportError(f"{file}: sha256 {sha[:16]}..., {root / META_FILE} records "
+                                  f"{entry['sha256'][:16]}... (corrupt or replaced)")
             try:
                 exp = jax.export.deserialize(bytearray(data))
             except Exception as e:  # noqa: BLE001  (flatbuffer / MLIR errors of a corrupt file)
@@ -333,7 +422,7 @@ class Segmenter:
                                   f"({type(e).__name__}: {str(e)[:200]})") from None
             check_platform(file, exp.platforms, backend)
             programs[str(entry["name"])] = exp
-            shas[str(entry["name"])] = _sha256(data)
+            shas[str(entry["name"])] = sha
             files[str(entry["name"])] = file
         if not programs:
             raise ExportError(f"{root / META_FILE}: lists no buckets")
@@ -469,6 +558,11 @@ class Segmenter:
             file = root / entry["onnx_file"]
             if not file.is_file():
                 raise ExportError(f"{file}: missing (listed in {root / META_FILE})")
+            if "onnx_sha256" in entry:
+                sha = _sha256(file.read_bytes())
+                if sha != entry["onnx_sha256"]:
+                    raise ExportError(f"{file}: sha256 {sha[:16]}..., {root / META_FILE} records "
+                                      f"{str(entry['onnx_sha256'])[:16]}... (corrupt or replaced)")
             try:
                 sess = ort.InferenceSession(str(file), sess_options=opts, providers=["CPUExecutionProvider"])
             except Exception as e:  # noqa: BLE001  (onnxruntime's errors of a corrupt file)
