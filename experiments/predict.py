@@ -64,7 +64,7 @@ def _default_config(fv: flags.FlagValues) -> str:
 
 def predict_exported(args) -> int:
     """The benchmark files of ``--exported=DIR`` (frames in order, host work overlapped)."""
-    from sfpnet_jax.deploy import Segmenter
+    from sfpnet_jax.deploy import Segmenter, SkippedFrame
 
     given = [f"--{k}" for k in ("workdir", "checkpoint", "official") if getattr(args, k)]
     if given:
@@ -93,9 +93,15 @@ def predict_exported(args) -> int:
             ids.append(dataset.frame_ids[i])
             yield frame.path or frame.frame_id, frame.points
 
+    # a frame the export cannot take (bad points, larger than its largest bucket) is a bad frame
+    # under the dataset's policy: "raise" stops with the error naming it, "skip" skips and reports
+    policy = getattr(dataset, "on_bad_frame", "raise")
     written = 0
-    for labels in seg.segment_stream(frames()):
-        frame_id = ids[written]
+    for k, labels in enumerate(seg.segment_stream(frames(), on_bad_frame=policy)):
+        frame_id = ids[k]
+        if isinstance(labels, SkippedFrame):
+            skips.add(labels.name, labels.reason)
+            continue
         if config.dataset == "nuscenes":
             write_nuscenes(out, args.split, frame_id, labels)
         else:

@@ -584,3 +584,52 @@ def test_export_replaces_an_earlier_export_as_a_whole(exported, tmp_path, monkey
     with pytest.raises(UserInputError, match=r"mine: a non-empty folder that is not an export \(no meta\.json\)"):
         ex.export_model(tmp_path / "mine", CFG, exported[1], **_export_kwargs())
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+
+
+def test_segment_stream_bad_frames_raise_or_skip(exported):
+    """A frame over the largest bucket stops the stream with an error naming it, or, with
+    ``on_bad_frame="skip"``, is yielded as a SkippedFrame in its place (issue 38, item 8)."""
+    from sfpnet_jax.deploy import SkippedFrame
+
+    seg = exported[3]
+    big = scene(20000, 9)
+    big[:, :2] *= 1.6
+    frames = [("a.bin", SMALL_FRAMES[0]), ("big.bin", big), ("c.bin", SMALL_FRAMES[1])]
+    with pytest.raises(host.BucketError, match=r"big\.bin: frame of 20000 points"):
+        list(seg.segment_stream(frames))
+    got = list(seg.segment_stream(frames, on_bad_frame="skip"))
+    assert len(got) == 3 and isinstance(got[1], SkippedFrame) and got[1].name == "big.bin"
+    assert "does not fit the largest exported bucket" in got[1].reason
+    np.testing.assert_array_equal(got[0], seg.segment(SMALL_FRAMES[0]))
+    np.testing.assert_array_equal(got[2], seg.segment(SMALL_FRAMES[1]))
+    with pytest.raises(UserInputError, match=r"on_bad_frame='drop': expected one of 'raise', 'skip'"):
+        list(seg.segment_stream(frames, on_bad_frame="drop"))
+
+
+@pytest.mark.slow      # an export of its own, compiled, and two commands (~25 s)
+def test_predict_exported_applies_the_bad_frame_policy_to_a_frame_over_the_largest_bucket(tmp_path, capsys):
+    """``predict --exported``: the val frame larger than the export's one bucket is a bad frame
+    under ``on_bad_frame``: ``raise`` names it, ``skip`` writes the other frames and reports it."""
+    from experiments import common, predict
+    from experiments.configs import synthetic
+
+    cfg = CFG.replace(classes=12)
+    config = synthetic.get_config()
+    dataset = common.make_dataset(config, "val")
+    layout = ex.layout_of(cfg, TILE)
+    scanned = [host.prepare(dataset[i].points, layout, voxel_size=0.4, point_range=None) for i in range(3)]
+    counts = sorted(p.voxels[0] for p in scanned)
+    assert counts[1] < counts[2]
+    big = next(i for i, p in enumerate(scanned) if p.voxels[0] == counts[2])
+    ex.export_model(tmp_path / "exp", cfg, init_variables(cfg, 0), scanned=scanned, voxel_size=0.4,
+                    point_range=None, class_names=dataset.info.class_names, tile=TILE,
+                    capacities=[counts[1]], platforms=("cpu",), dataset="synthetic", log=lambda *_: None)
+    argv = [f"--exported={tmp_path / 'exp'}", "--split=val", "--max_frames=3"]
+    name = dataset[big].path
+    with pytest.raises(host.BucketError, match=rf"{name}: frame of \d+ points / {counts[2]} voxels does not fit"):
+        predict.main([*argv, f"--out={tmp_path / 'raise'}"])
+    assert predict.main([*argv, f"--out={tmp_path / 'skip'}", "--config.dataset_kwargs.on_bad_frame=skip"]) == 0
+    files = sorted(p.name for p in (tmp_path / "skip").rglob("*.label"))
+    assert files == sorted(f"{i:06d}.label" for i in range(3) if i != big)
+    out = capsys.readouterr().out
+    assert "wrote predictions for 2 frames" in out and f"skipped 1 bad frame(s): {name} (" in out, out

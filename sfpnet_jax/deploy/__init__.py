@@ -5,6 +5,6 @@ neither Flax nor the model code (:class:`~.runtime.Segmenter`).
 host voxelization and table code); the export side is ``sfpnet_jax.deploy.export``.
 """
 
-from sfpnet_jax.deploy.runtime import ExportError, Segmenter
+from sfpnet_jax.deploy.runtime import ExportError, Segmenter, SkippedFrame
 
-__all__ = ["Segmenter", "ExportError"]
+__all__ = ["Segmenter", "ExportError", "SkippedFrame"]

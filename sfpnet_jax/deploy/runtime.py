@@ -13,6 +13,7 @@ Flax, nor the model, nor the config system (ml_collections), nor orbax is import
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import hashlib
 import json
 import pathlib
@@ -44,7 +45,7 @@ sha256 in ``meta.json["executables"]``. Loading one unpickles it (code runs), so
 _REQUIRED = ("format", "format_version", "class_names", "voxel_size", "point_range",
              "input_channels", "layout", "buckets")
 
-__all__ = ["ExportError", "Segmenter", "FORMAT", "FORMAT_VERSION", "META_FILE", "WEIGHTS_FILE",
+__all__ = ["ExportError", "Segmenter", "SkippedFrame", "FORMAT", "FORMAT_VERSION", "META_FILE", "WEIGHTS_FILE",
            "canonical_platform", "process_platform", "check_platform"]
 
 
@@ -323,6 +324,19 @@ def _use_compile_cache(root: pathlib.Path, cache: str | bool) -> None:
     except OSError:
         return                  # a read-only export folder: compile on every start
     jax.config.update("jax_compilation_cache_dir", str(folder))
+
+
+@dataclasses.dataclass(frozen=True)
+class SkippedFrame:
+    """What :meth:`Segmenter.segment_stream` yields, with ``on_bad_frame="skip"``, in place of
+    a frame it could not segment (bad points, or larger than the largest bucket): its name and
+    why."""
+
+    name: str
+    reason: str
+
+
+ON_BAD_FRAME = ("raise", "skip")
 
 
 class Segmenter:
@@ -611,11 +625,27 @@ class Segmenter:
         return self._finish(prep, self.run(bucket, inputs), return_probs)
 
     def segment_stream(self, frames: Iterable, *, return_probs: bool = False,
-                       prefetch: int = 1) -> Iterator:
+                       prefetch: int = 1, on_bad_frame: str = "raise") -> Iterator:
         """Segment ``frames`` (arrays, or ``(name, array)`` pairs) in order, preparing the
         next ``prefetch`` frames on a host thread (voxelization, tables, padding and the copy
-        to the device) while the current one runs."""
+        to the device) while the current one runs.
+
+        ``on_bad_frame``: a frame that cannot be segmented (points not ``[P, input_channels]``,
+        NaN/inf, empty, larger than the largest bucket: a :class:`UserInputError` naming it)
+        stops the stream with that error (``"raise"``), or is yielded as a
+        :class:`SkippedFrame` in its place and the stream goes on (``"skip"``)."""
+        if on_bad_frame not in ON_BAD_FRAME:
+            raise UserInputError(f"on_bad_frame={on_bad_frame!r}: expected one of "
+                                 f"{', '.join(map(repr, ON_BAD_FRAME))}")
         it = iter(frames)
+
+        def host_work(pts, name):
+            try:
+                return self._prepare_on_device(pts, name)
+            except UserInputError as e:
+                if on_bad_frame == "raise":
+                    raise
+                return SkippedFrame(name, str(e))
 
         def named(i, item):
             if isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str):
@@ -634,14 +664,19 @@ class Segmenter:
                     return False
                 name, pts = named(index, item)
                 index += 1
-                pending.append(pool.submit(self._prepare_on_device, pts, name))
+                pending.append(pool.submit(host_work, pts, name))
                 return True
 
             for _ in range(1 + max(0, int(prefetch))):
                 if not submit():
                     break
             while pending:
-                prep, bucket, inputs = pending.pop(0).result()
+                prepared = pending.pop(0).result()
+                if isinstance(prepared, SkippedFrame):
+                    submit()
+                    yield prepared
+                    continue
+                prep, bucket, inputs = prepared
                 outputs = self.run(bucket, inputs)
                 submit()               # the next frame's host work overlaps this frame's run
                 yield self._finish(prep, outputs, return_probs)
