@@ -249,7 +249,8 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
 
 def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
                 *, impl: str = "flat") -> bytes:
-    """The same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops), bytes.
+    """The same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops), bytes; a
+    failure of the exporter is an :class:`ExportError` naming the format and the bucket.
 
     The function is traced to a jaxpr first and jax2onnx converts that jaxpr's primitives
     (gather, scatter-add, dot_general, ...): its own ``jnp.take`` override does not accept the
@@ -268,10 +269,15 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
     def replay(*xs):
         return tuple(eval_jaxpr(closed.jaxpr, closed.consts, *xs))
 
-    model = jax2onnx.to_onnx(replay, input_specs(layout, bucket), model_name="sfpnet",
-                             input_names=onnx_input_names(layout),
-                             output_names=["voxel_logits", "point_labels"])
-    return model.SerializeToString()
+    try:
+        model = jax2onnx.to_onnx(replay, input_specs(layout, bucket), model_name="sfpnet",
+                                 input_names=onnx_input_names(layout),
+                                 output_names=["voxel_logits", "point_labels"])
+        return model.SerializeToString()
+    except Exception as e:  # noqa: BLE001  (jax2onnx / protobuf errors, e.g. the 2 GiB cap)
+        raise ExportError(f"--format=onnx: bucket {bucket.name}: the ONNX export failed "
+                          f"({type(e).__name__}: {str(e).strip()[:300]}); export --format=jax "
+                          "alone, or see docs/deploy.md (ONNX)") from e
 
 
 def _storable(a: np.ndarray) -> np.ndarray:
