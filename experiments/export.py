@@ -5,14 +5,20 @@ without the model code; ``--precompile`` (default) adds this machine's compiled 
     python -m experiments.export --workdir=W | --checkpoint=DIR | --official=FILE.pth
            [--dataset=NAME --data_root=DIR] --out=DIR [--format=jax[,onnx]] [--capacities=N1,N2]
            [--scan_split=train --scan_frames=64] [--platforms=cpu,cuda]
+           [--bucket_ratios=FILE.json|EXPORT_DIR|'{"voxels": [...], ...}']
 
 The buckets are sized from a scan of ``--scan_frames`` frames of ``--scan_split`` (see
 docs/deploy.md, "The bucket rule"); ``--capacities`` gives the level-0 voxel capacities
-instead of the scan's quantiles. ``--format=jax,onnx`` also writes ``bucket_<i>.onnx`` (jax2onnx,
+instead of the scan's quantiles; with ``--bucket_ratios`` too (the other dimensions per level-0
+voxel, or an earlier export whose largest bucket's ratios are taken) no frame is read and no
+``--data_root`` is needed (e.g. the authors' checkpoint without their dataset). ``--format=jax,onnx`` also writes ``bucket_<i>.onnx`` (jax2onnx,
 the ``flat`` lowering). ``--tta`` other than 1 is rejected (see docs/deploy.md).
 """
 
 from __future__ import annotations
+
+import json
+import pathlib
 
 from absl import flags
 
@@ -20,6 +26,7 @@ from experiments import common
 from sfpnet_jax.errors import UserInputError
 
 FORMATS = ("jax", "onnx")
+NO_DATA_ROOT = "(none: no frames read)"
 
 
 def define_flags(fv: flags.FlagValues) -> None:
@@ -39,6 +46,11 @@ def define_flags(fv: flags.FlagValues) -> None:
                          "executables saved under OUT/aot (a later Segmenter start on the same "
                          "kind of machine loads them: no compile, no lowering) and JAX's compile "
                          "cache OUT/xla_cache", flag_values=fv)
+    flags.DEFINE_string("bucket_ratios", None, "with --capacities: size the buckets' other "
+                        "dimensions from these ratios per level-0 voxel instead of a scan (no frames "
+                        "read, no --data_root): a JSON file or inline JSON {\"voxels\": [per level], "
+                        "\"tiles\": [per rulebook], \"points\": r}, or an export folder / its "
+                        "meta.json (its largest bucket's ratios)", flag_values=fv)
     flags.DEFINE_string("conv_impl", None, "conv lowering for every platform (default: scan on "
                         "CPU, flat on CUDA)", flag_values=fv)
 
@@ -68,29 +80,58 @@ def check_flags(args) -> list[int]:
     for p in args.platforms:
         if p not in ("cpu", "cuda", "rocm", "tpu"):
             raise UserInputError(f"--platforms: unknown platform {p!r} (cpu, cuda, rocm, tpu)")
-    return _capacities(args.capacities)
+    caps = _capacities(args.capacities)
+    if args.bucket_ratios and not caps:
+        raise UserInputError("--bucket_ratios needs --capacities (the level-0 capacities they scale)")
+    return caps
+
+
+def _read_ratios(value: str):
+    """The JSON of ``--bucket_ratios``: inline, a file, or an export folder's meta.json."""
+    text = value.strip()
+    if not text.startswith("{"):
+        path = pathlib.Path(value)
+        if path.is_dir():
+            path = path / "meta.json"
+        try:
+            text = path.read_text()
+        except OSError as e:
+            raise UserInputError(f"--bucket_ratios={value}: cannot read {path} ({e.strerror})") from None
+    try:
+        return json.loads(text)
+    except ValueError as e:
+        raise UserInputError(f"--bucket_ratios={value}: not valid JSON ({e})") from None
 
 
 def main(argv=None) -> int:
     args = common.parse_command_line(argv, define_flags, doc=__doc__,
                                      default_config=common.dataset_config_name)
     capacities = check_flags(args)
+    ratios_json = _read_ratios(args.bucket_ratios) if args.bucket_ratios else None
+    if ratios_json is not None and not args.data_root:
+        # no frame is read: the config check's "--dataset=NAME needs --data_root" does not apply
+        args.data_root = NO_DATA_ROOT
     config, model_cfg, variables = common.model_and_config_from_flags(args)
     from sfpnet_jax.deploy import export as ex, host
 
     info = common.dataset_info(config)
-    split = args.scan_split or config.get("train_split", "train")
-    dataset = common.make_dataset(config, split)
-    n = len(dataset) if not args.scan_frames else min(len(dataset), args.scan_frames)
-    if n == 0:
-        raise UserInputError(f"split {split!r} has no frames to size the buckets from")
     layout = ex.layout_of(model_cfg, int(config.tile))
     point_range = tuple(config.point_range) or None
-    scanned = []
-    for i in range(n):
-        frame = dataset[i]
-        scanned.append(host.prepare(frame.points, layout, voxel_size=float(config.voxel_size),
-                                    point_range=point_range, where=frame.path or frame.frame_id))
+    scanned, ratios, dataset = [], None, None
+    if ratios_json is not None:
+        ratios = host.BucketRatios.from_json(ratios_json, layout, where=f"--bucket_ratios={args.bucket_ratios}")
+        scan_note = "no frames read (--capacities with --bucket_ratios)"
+    else:
+        split = args.scan_split or config.get("train_split", "train")
+        dataset = common.make_dataset(config, split)
+        n = len(dataset) if not args.scan_frames else min(len(dataset), args.scan_frames)
+        if n == 0:
+            raise UserInputError(f"split {split!r} has no frames to size the buckets from")
+        for i in range(n):
+            frame = dataset[i]
+            scanned.append(host.prepare(frame.points, layout, voxel_size=float(config.voxel_size),
+                                        point_range=point_range, where=frame.path or frame.frame_id))
+        scan_note = f"{n} frames of split {split!r}"
     table = getattr(dataset, "label_table", None)
     label_maps = {}
     if table is not None:
@@ -101,9 +142,9 @@ def main(argv=None) -> int:
         args.out, model_cfg, variables, scanned=scanned, voxel_size=float(config.voxel_size),
         point_range=point_range, class_names=info.class_names, tile=int(config.tile),
         capacities=capacities or None, platforms=args.platforms, impl=args.conv_impl,
-        formats=tuple(args.format), precompile=args.precompile,
+        formats=tuple(args.format), precompile=args.precompile, ratios=ratios,
         ignore_label=info.ignore_label, label_maps=label_maps, source=str(source),
-        dataset=config.dataset, scan_note=f"{n} frames of split {split!r}")
+        dataset=config.dataset, scan_note=scan_note)
     print(f"wrote {len(meta['buckets'])} bucket(s) and meta.json under {args.out}")
     return 0
 

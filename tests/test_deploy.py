@@ -652,3 +652,52 @@ def test_an_onnx_exporter_failure_is_an_export_error_naming_the_format(exported,
                        r"\(RuntimeError: Failed to serialize proto\)"):
         ex.export_model(tmp_path / "onnx", CFG, exported[1], formats=("jax", "onnx"), **_export_kwargs())
     assert list(tmp_path.iterdir()) == []
+
+
+def test_bucket_ratios_size_buckets_without_frames(exported):
+    """``host.BucketRatios`` from an export's meta.json give that export's buckets back, and bad
+    ratios are one UserInputError naming where they came from."""
+    layout = ex.layout_of(CFG, TILE)
+    meta = exported[2]
+    ratios = host.BucketRatios.from_json(meta, layout, where="meta.json")
+    largest = max(meta["buckets"], key=lambda b: b["voxels"][0])
+    (b,) = host.buckets_from_ratios([largest["voxels"][0]], ratios, layout)
+    assert list(b.voxels) == largest["voxels"] and list(b.tiles) == largest["tiles"]
+    assert b.points == largest["points"]
+    assert host.BucketRatios.from_json(ratios.to_json(), layout) == ratios
+    with pytest.raises(UserInputError, match=r"r\.json: 2 levels and 1 rulebooks, the model has 3 levels"):
+        host.BucketRatios.from_json({"voxels": [1, 0.5], "tiles": [3], "points": 4}, layout, where="r.json")
+    with pytest.raises(UserInputError, match=r"r\.json: expected .*\(KeyError: 'points'\)"):
+        host.BucketRatios.from_json({"voxels": [1, 0.5, 0.2], "tiles": [3] * 5}, layout, where="r.json")
+    with pytest.raises(UserInputError, match=r"r\.json: an export of other kernels or tile \(tile 32, this model's is 256\)"):
+        host.BucketRatios.from_json(meta, ex.layout_of(CFG, 256), where="r.json")
+
+
+@pytest.mark.slow      # an export command of its own and a compile (~40 s)
+def test_export_with_capacities_and_ratios_reads_no_frames(exported, tmp_path, monkeypatch):
+    """Issue 38, item 6: ``--capacities`` with ``--bucket_ratios`` exports a checkpoint for a
+    dataset whose frames are not there (no --data_root), reading no frame."""
+    from experiments import export as export_cmd
+    from sfpnet_jax.data import get_info
+    from sfpnet_jax.train import config as train_config
+    from sfpnet_jax.train.checkpoint import save_converted
+
+    info = get_info("smid")
+    cfg = CFG.replace(input_c=info.num_input_channels, classes=info.num_classes)
+    save_converted(tmp_path / "ck", cfg, init_variables(cfg, 0))
+
+    def no_reading(*_, **__):
+        raise AssertionError("a dataset was opened")
+
+    monkeypatch.setattr(train_config, "make_dataset", no_reading)
+    monkeypatch.setattr(export_cmd.common, "make_dataset", no_reading)
+    argv = [f"--checkpoint={tmp_path / 'ck'}", "--dataset=smid", f"--config.tile={TILE}",
+            f"--config.voxel_size={VOXEL}", "--capacities=3000", "--noprecompile", "--platforms=cpu",
+            f"--out={tmp_path / 'exp'}"]
+    with pytest.raises(UserInputError, match=r"--dataset=smid needs --data_root"):
+        export_cmd.main(argv)                    # without ratios the scan needs the frames
+    assert export_cmd.main([*argv, f"--bucket_ratios={exported[0]}"]) == 0
+    seg = Segmenter.load(tmp_path / "exp")
+    assert [b.voxels[0] for b in seg.buckets] == [3000] and seg.meta["bucket_rule"]["scanned_frames"] == 0
+    labels = seg.segment(SMALL_FRAMES[0][:, :3])
+    assert labels.shape == (len(SMALL_FRAMES[0]),)

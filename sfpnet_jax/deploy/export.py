@@ -40,8 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, default_capacities, input_names,
-                                    make_buckets)
+from sfpnet_jax.deploy.host import (Bucket, BucketRatios, Layout, Prepared, buckets_from_ratios,
+                                    default_capacities, input_names, make_buckets)
 from sfpnet_jax.deploy.runtime import (AOT_DIR, FORMAT, FORMAT_VERSION, META_FILE, WEIGHTS_FILE,
                                        ExportError)
 from sfpnet_jax.errors import UserInputError
@@ -323,12 +323,14 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                  ignore_label: int = 255, label_maps: Mapping[str, Any] | None = None,
                  source: str = "", dataset: str = "", scan_note: str = "",
                  model_config: Mapping[str, Any] | None = None, precompile: bool = False,
-                 log=print) -> dict:
+                 ratios: BucketRatios | None = None, log=print) -> dict:
     """Export ``variables`` to ``out``: ``bucket_<i>.jaxexport`` per bucket, the weights they
     share (``weights.npz``, :func:`weights_of`) and ``meta.json``.
 
     ``scanned``: host tables of frames that size the buckets (:func:`host.make_buckets`);
     ``capacities``: level-0 capacities (default: :func:`host.default_capacities` of the scan);
+    ``ratios``: size the buckets' other dimensions from these (:class:`host.BucketRatios`,
+    with ``capacities``) instead of the scan: ``scanned`` may then be empty (no frames read);
     ``formats``: ``jax`` always, ``onnx`` adds ``bucket_<i>.onnx`` (:func:`export_onnx`);
     ``precompile``: compile every bucket for this machine in a fresh runtime process
     (``Segmenter.warmup(save=True)``), saving the executables under ``out/aot`` (a later start
@@ -342,6 +344,11 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     Returns the meta dict written."""
     if len(class_names) != cfg.classes:
         raise UserInputError(f"{len(class_names)} class names for a model with {cfg.classes} classes")
+    if ratios is not None and not capacities:
+        raise UserInputError("bucket ratios need the level-0 capacities (--capacities)")
+    if ratios is None and not scanned:
+        raise UserInputError("no frames to size the capacity buckets from (give --capacities and "
+                             "--bucket_ratios to export without reading any)")
     layout = layout_of(cfg, tile)
     out = pathlib.Path(out)
     _check_target(out)
@@ -357,7 +364,7 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                              impl=impl, formats=formats, ignore_label=ignore_label,
                              label_maps=label_maps, source=source, dataset=dataset,
                              scan_note=scan_note, model_config=model_config,
-                             precompile=precompile, log=log)
+                             precompile=precompile, ratios=ratios, log=log)
         _replace_folder(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
@@ -403,14 +410,28 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
                   platforms: Sequence[str], impl: str | Mapping[str, str] | None,
                   formats: Sequence[str], ignore_label: int, label_maps: Mapping[str, Any] | None,
                   source: str, dataset: str, scan_note: str,
-                  model_config: Mapping[str, Any] | None, precompile: bool, log) -> dict:
+                  model_config: Mapping[str, Any] | None, precompile: bool,
+                  ratios: BucketRatios | None, log) -> dict:
     """The files of :func:`export_model`, written into ``work`` (named as ``out`` in the log)."""
     rule = "given by --capacities"
     if not capacities:
         capacities = default_capacities([p.voxels[0] for p in scanned])
         rule = ("level-0 capacities: the median and 1.15x the maximum of the scanned frames' "
                 "voxel counts, rounded up to 256 (merged when within 20%)")
-    buckets = make_buckets(scanned, capacities, layout)
+    if ratios is not None:
+        buckets = buckets_from_ratios(capacities, ratios, layout)
+        other = (f"coarser levels' voxels, each rulebook's tiles and the points: the capacity times "
+                 f"the given ratios {ratios.to_json()} (no frames read)")
+    else:
+        buckets = make_buckets(scanned, capacities, layout)
+        other = ("coarser levels' voxels, each rulebook's tiles and the points: the capacity times "
+                 "the largest per-voxel ratio among the scanned frames of at least half the "
+                 "capacity (+5% on tiles)")
+    scan_stats = None
+    if scanned:
+        scan_stats = {"min": int(min(p.voxels[0] for p in scanned)),
+                      "median": float(np.median([p.voxels[0] for p in scanned])),
+                      "max": int(max(p.voxels[0] for p in scanned))}
     names, arrays, _ = weights_of(variables)
     keys = [f"w{i:04d}" for i in range(len(arrays))]
     with open(work / WEIGHTS_FILE, "wb") as f:    # uncompressed: read back with one np.load
@@ -448,16 +469,11 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
         "formats": list(formats), "onnx_inputs": onnx_input_names(layout) if "onnx" in formats else None,
         "weights": weights, "buckets": entries,
         "bucket_rule": {"capacities": rule,
-                        "other_dimensions": "coarser levels' voxels, each rulebook's tiles and the "
-                        "points: the capacity times the largest per-voxel ratio among the scanned "
-                        "frames of at least half the capacity (+5% on tiles)",
+                        "other_dimensions": other,
                         "matching": "a frame runs in the smallest bucket that holds all its "
                         "dimensions; one that fits none is an error (never truncated)",
                         "scan": scan_note, "scanned_frames": len(scanned),
-                        "scanned_level0_voxels": {
-                            "min": int(min(p.voxels[0] for p in scanned)),
-                            "median": float(np.median([p.voxels[0] for p in scanned])),
-                            "max": int(max(p.voxels[0] for p in scanned))}},
+                        "scanned_level0_voxels": scan_stats},
         "outputs": ["voxel_logits [V0, K] float32", "point_labels [P] int32"],
         "model_config": dict(model_config or dataclasses.asdict(cfg)),
         "source": source, "versions": _versions(),

@@ -32,8 +32,8 @@ from sfpnet_jax.sparse import tables
 from sfpnet_jax.sparse.tables import KernelSpec
 from sfpnet_jax.sparse.voxelize import voxelize
 
-__all__ = ["Layout", "Bucket", "Prepared", "BucketError", "prepare", "prepare_voxels", "pack",
-           "choose_bucket", "input_names"]
+__all__ = ["Layout", "Bucket", "Prepared", "BucketError", "BucketRatios", "prepare",
+           "prepare_voxels", "pack", "choose_bucket", "input_names", "buckets_from_ratios"]
 
 
 class BucketError(UserInputError):
@@ -310,4 +310,66 @@ def make_buckets(scanned: Sequence[Prepared], capacities: Sequence[int], layout:
         points = max([_round_up(r * cap, 256)] + [p.num_points for p in fit])
         out.append(Bucket(name=f"b{bi}_{cap}", voxels=tuple(voxels), tiles=tuple(tiles),
                           points=_round_up(points, 256)))
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class BucketRatios:
+    """The dimensions of a bucket per level-0 voxel, for sizing buckets without reading any
+    frame: the voxels of every level (level 0: 1), the tiles of every rulebook (in
+    :meth:`Layout.rulebook_names` order, headroom included) and the point slots."""
+
+    voxels: tuple[float, ...]
+    tiles: tuple[float, ...]
+    points: float
+
+    def to_json(self) -> dict:
+        return {"voxels": list(self.voxels), "tiles": list(self.tiles), "points": self.points}
+
+    @classmethod
+    def from_json(cls, d: Any, layout: Layout, where: str = "bucket ratios") -> "BucketRatios":
+        """From ``{"voxels": [...], "tiles": [...], "points": r}``, or from an export's
+        ``meta.json`` (the ratios of its largest bucket); :class:`UserInputError` naming
+        ``where`` unless they match ``layout``."""
+        try:
+            if isinstance(d, Mapping) and "buckets" in d:
+                other = Layout.from_json(d["layout"]) if "layout" in d else layout
+                if (other.kernels, other.tile) != (layout.kernels, layout.tile):
+                    raise UserInputError(f"{where}: an export of other kernels or tile (tile "
+                                         f"{other.tile}, this model's is {layout.tile}): its "
+                                         "ratios do not apply")
+                b = max((Bucket.from_json(e) for e in d["buckets"]), key=lambda b: b.voxels[0])
+                d = {"voxels": [v / b.voxels[0] for v in b.voxels],
+                     "tiles": [t / b.voxels[0] for t in b.tiles], "points": b.points / b.voxels[0]}
+            r = cls(voxels=tuple(float(v) for v in d["voxels"]), tiles=tuple(float(t) for t in d["tiles"]),
+                    points=float(d["points"]))
+        except UserInputError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise UserInputError(f"{where}: expected {{\"voxels\": [...], \"tiles\": [...], \"points\": "
+                                 f"r}} or an export's meta.json ({type(e).__name__}: {e})") from None
+        names = layout.rulebook_names()
+        if len(r.voxels) != layout.num_levels or len(r.tiles) != len(names):
+            raise UserInputError(f"{where}: {len(r.voxels)} levels and {len(r.tiles)} rulebooks, the "
+                                 f"model has {layout.num_levels} levels and {len(names)} rulebooks "
+                                 f"({', '.join(names)})")
+        if not all(math.isfinite(x) and x > 0 for x in (*r.voxels, *r.tiles, r.points)):
+            raise UserInputError(f"{where}: every ratio must be a positive number")
+        return r
+
+
+def buckets_from_ratios(capacities: Sequence[int], ratios: BucketRatios, layout: Layout) -> list[Bucket]:
+    """Buckets for level-0 ``capacities`` whose other dimensions are ``ratios`` times the
+    capacity (no frames read; a coarser level never holds more voxels than the finer one)."""
+    def scaled(r: float, cap: int) -> float:
+        return round(r * cap, 6)       # ratios read from an export give its integers back
+
+    out = []
+    for bi, cap in enumerate(sorted(int(c) for c in capacities)):
+        voxels = [cap]
+        for r in ratios.voxels[1:]:
+            voxels.append(min(_round_up(scaled(r, cap), 8), voxels[-1]))
+        tiles = [max(int(math.ceil(scaled(r, cap))), 1) for r in ratios.tiles]
+        out.append(Bucket(name=f"b{bi}_{cap}", voxels=tuple(voxels), tiles=tuple(tiles),
+                          points=_round_up(scaled(ratios.points, cap), 256)))
     return out
