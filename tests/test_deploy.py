@@ -413,14 +413,18 @@ def test_platform_check_accepts_the_process_platform_by_canonical_name():
 def test_failed_accelerator_lowering_is_an_error_naming_it(monkeypatch):
     """A platform whose lowering fails is an ExportError naming it and the cause, not a program
     silently without it (issue 36, item 2); a CPU-only export is asked for explicitly."""
-    real = jax.export.export
+    class Program:                  # what a CPU lowering gives (the fixture checks a real one)
+        platforms = ("cpu",)
+
+        def serialize(self):
+            return b"program"
 
     def no_cuda(fn, *, platforms=None, **kw):
-        if platforms and "cuda" in platforms:
-            def fail(*_):
+        def lower(*_):
+            if "cuda" in platforms:
                 raise RuntimeError("MLIR translation rule for primitive 'gather' not found for platform cuda")
-            return fail
-        return real(fn, platforms=platforms, **kw)
+            return Program()
+        return lower
 
     monkeypatch.setattr(jax.export, "export", no_cuda)
     variables = init_variables(CFG, 0)
@@ -430,8 +434,7 @@ def test_failed_accelerator_lowering_is_an_error_naming_it(monkeypatch):
     with pytest.raises(ExportError, match=r"bucket b0_\d+: lowering for cuda failed \(RuntimeError: MLIR "
                        r"translation rule .* platform cuda\); for a CPU-only export ask for it: --platforms=cpu"):
         ex.export_bucket(CFG, variables, layout, bucket)
-    data, plats = ex.export_bucket(CFG, variables, layout, bucket, platforms=("cpu",))
-    assert plats == ("cpu",) and jax.export.deserialize(bytearray(data)).platforms == ("cpu",)
+    assert ex.export_bucket(CFG, variables, layout, bucket, platforms=("cpu",)) == (b"program", ("cpu",))
 
 
 class _WritesAFile:
@@ -628,7 +631,8 @@ def test_predict_exported_applies_the_bad_frame_policy_to_a_frame_over_the_large
     name = dataset[big].path
     with pytest.raises(host.BucketError, match=rf"{name}: frame of \d+ points / {counts[2]} voxels does not fit"):
         predict.main([*argv, f"--out={tmp_path / 'raise'}"])
-    assert predict.main([*argv, f"--out={tmp_path / 'skip'}", "--config.dataset_kwargs.on_bad_frame=skip"]) == 0
+    assert predict.main([*argv, f"--out={tmp_path / 'skip'}", "--config.dataset_kwargs.on_bad_frame=skip",
+                         "--trust_executables"]) == 0          # (no aot/ here: the programs)
     files = sorted(p.name for p in (tmp_path / "skip").rglob("*.label"))
     assert files == sorted(f"{i:06d}.label" for i in range(3) if i != big)
     out = capsys.readouterr().out
@@ -701,3 +705,10 @@ def test_export_with_capacities_and_ratios_reads_no_frames(exported, tmp_path, m
     assert [b.voxels[0] for b in seg.buckets] == [3000] and seg.meta["bucket_rule"]["scanned_frames"] == 0
     labels = seg.segment(SMALL_FRAMES[0][:, :3])
     assert labels.shape == (len(SMALL_FRAMES[0]),)
+
+
+def test_predict_trust_executables_needs_exported(tmp_path):
+    from experiments import predict
+
+    with pytest.raises(UserInputError, match=r"--trust_executables applies to --exported only"):
+        predict.main(["--trust_executables", "--checkpoint=/nonexistent", f"--out={tmp_path}"])
