@@ -347,6 +347,7 @@ def test_onnx_export_matches_the_jax_program(exported, tmp_path):
     (["--format=onnx"], r"--format must include jax"),
     (["--capacities=12k"], r"--capacities must be integers, got 12k"),
     (["--platforms=cpu,metal"], r"--platforms: unknown platform 'metal'"),
+    (["--bucket_ratios={}"], r"--bucket_ratios needs --capacities"),
 ])
 def test_export_command_rejects_unsupported_flags(argv, match, tmp_path):
     from experiments import export as export_cmd

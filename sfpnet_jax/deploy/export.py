@@ -43,7 +43,7 @@ import numpy as np
 from sfpnet_jax.deploy.host import (Bucket, BucketRatios, Layout, Prepared, buckets_from_ratios,
                                     default_capacities, input_names, make_buckets)
 from sfpnet_jax.deploy.runtime import (AOT_DIR, FORMAT, FORMAT_VERSION, META_FILE, WEIGHTS_FILE,
-                                       ExportError)
+                                       ExportError, file_sha256)
 from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches
@@ -293,14 +293,6 @@ def onnx_input_names(layout: Layout) -> list[str]:
     return [n.replace("/", "_") for n in input_names(layout)]
 
 
-def _file_sha256(path: pathlib.Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 24), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _versions() -> dict:
     import flax  # noqa: PLC0415  (export side only)
     import jaxlib  # noqa: PLC0415
@@ -437,7 +429,7 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
     with open(work / WEIGHTS_FILE, "wb") as f:    # uncompressed: read back with one np.load
         np.savez(f, **{k: _storable(a) for k, a in zip(keys, arrays)})
     weights = {"file": WEIGHTS_FILE, "bytes": (work / WEIGHTS_FILE).stat().st_size,
-               "sha256": _file_sha256(work / WEIGHTS_FILE),
+               "sha256": file_sha256(work / WEIGHTS_FILE),
                "arrays": len(arrays), "keys": keys, "names": names,
                "shapes": [list(a.shape) for a in arrays], "dtypes": [str(a.dtype) for a in arrays]}
     log(f"wrote {len(arrays)} weight arrays -> {out / WEIGHTS_FILE} ({weights['bytes'] / 2**20:.1f} MiB)")

@@ -280,6 +280,16 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def file_sha256(path: pathlib.Path) -> str:
+    """The sha256 of the file ``path``, read in 16 MiB blocks (weights and ONNX models are
+    hundreds of MiB)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 24), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def _trusted_executable(root: pathlib.Path, meta: dict, file: pathlib.Path) -> bytes:
     """The bytes of saved executable ``file``, checked against the sha256 that
     ``meta.json["executables"]`` recorded when it was written (:class:`ExportError` naming the
@@ -573,7 +583,7 @@ class Segmenter:
             if not file.is_file():
                 raise ExportError(f"{file}: missing (listed in {root / META_FILE})")
             if "onnx_sha256" in entry:
-                sha = _sha256(file.read_bytes())
+                sha = file_sha256(file)
                 if sha != entry["onnx_sha256"]:
                     raise ExportError(f"{file}: sha256 {sha[:16]}..., {root / META_FILE} records "
                                       f"{str(entry['onnx_sha256'])[:16]}... (corrupt or replaced)")
