@@ -111,7 +111,13 @@ def main(argv=None) -> int:
     if ratios_json is not None and not args.data_root:
         # no frame is read: the config check's "--dataset=NAME needs --data_root" does not apply
         args.data_root = NO_DATA_ROOT
-    config, model_cfg, variables = common.model_and_config_from_flags(args)
+    try:
+        config, model_cfg, variables = common.model_and_config_from_flags(args)
+    except UserInputError as e:
+        if capacities and "needs --data_root" in str(e):
+            raise type(e)(f"{e}\n(or, with --capacities, give --bucket_ratios to export without "
+                          "reading any frame: see docs/deploy.md, \"The bucket rule\")") from None
+        raise
     from sfpnet_jax.deploy import export as ex, host
 
     info = common.dataset_info(config)

@@ -699,7 +699,7 @@ def test_export_with_capacities_and_ratios_reads_no_frames(exported, tmp_path, m
     argv = [f"--checkpoint={tmp_path / 'ck'}", "--dataset=smid", f"--config.tile={TILE}",
             f"--config.voxel_size={VOXEL}", "--capacities=3000", "--noprecompile", "--platforms=cpu",
             f"--out={tmp_path / 'exp'}"]
-    with pytest.raises(UserInputError, match=r"--dataset=smid needs --data_root"):
+    with pytest.raises(UserInputError, match=r"(?s)--dataset=smid needs --data_root.*give --bucket_ratios"):
         export_cmd.main(argv)                    # without ratios the scan needs the frames
     assert export_cmd.main([*argv, f"--bucket_ratios={exported[0]}"]) == 0
     seg = Segmenter.load(tmp_path / "exp")
