@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import hashlib
 import json
 import pathlib
 import os
@@ -32,15 +33,17 @@ import platform
 import shutil
 import subprocess
 import sys
+import uuid
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, default_capacities, input_names,
-                                    make_buckets)
-from sfpnet_jax.deploy.runtime import AOT_DIR, FORMAT, FORMAT_VERSION, META_FILE, WEIGHTS_FILE
+from sfpnet_jax.deploy.host import (Bucket, BucketRatios, Layout, Prepared, buckets_from_ratios,
+                                    default_capacities, input_names, make_buckets)
+from sfpnet_jax.deploy.runtime import (AOT_DIR, FORMAT, FORMAT_VERSION, META_FILE, WEIGHTS_FILE,
+                                       ExportError, file_sha256)
 from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet, Switches
@@ -206,9 +209,12 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
 
     ``impl``: the conv lowering, one for all platforms or per platform (default
     :data:`DEFAULT_IMPL`; with different lowerings the program picks its branch by platform,
-    ``lax.platform_dependent``). Lowering for every platform of ``platforms`` is tried; where
-    that fails (no CUDA lowering available) the program holds ``cpu`` only."""
-    platforms = tuple(platforms)
+    ``lax.platform_dependent``). The program holds every platform of ``platforms`` or none: a
+    platform whose lowering fails is an :class:`ExportError` naming it and the cause (never a
+    program silently without it); ask for ``platforms=("cpu",)`` for a CPU-only program."""
+    platforms = tuple(str(p).lower() for p in platforms)
+    if not platforms:
+        raise UserInputError("platforms: at least one platform to lower for (cpu, cuda, rocm, tpu)")
     impl = DEFAULT_IMPL if impl is None else impl
     impls = {p: impl for p in platforms} if isinstance(impl, str) else {p: impl.get(p, "flat") for p in platforms}
     bad = sorted({v for v in impls.values() if v not in _IMPLS})
@@ -216,20 +222,35 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
         raise UserInputError(f"conv lowering must be one of {', '.join(_IMPLS)}, got {bad[0]!r}")
     _, arrays, treedef = weights_of(variables)
     specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket)
+
+    def lower(plats: tuple[str, ...]):
+        return jax.export.export(_program(cfg, treedef, layout, bucket, plats, impls),
+                                 platforms=plats)(*specs)
+
     try:
-        exp = jax.export.export(_program(cfg, treedef, layout, bucket, platforms, impls),
-                                platforms=platforms)(*specs)
-    except Exception:  # noqa: BLE001  (a platform's lowering is unavailable here)
-        if platforms == ("cpu",):
-            raise
-        exp = jax.export.export(_program(cfg, treedef, layout, bucket, ("cpu",), impls),
-                                platforms=("cpu",))(*specs)
+        exp = lower(platforms)
+    except Exception as e:  # noqa: BLE001  (which platform failed: each one lowered alone)
+        failed, cause = ", ".join(platforms), e
+        if len(platforms) > 1:
+            for p in platforms:
+                try:
+                    lower((p,))
+                except Exception as e_p:  # noqa: BLE001
+                    failed, cause = p, e_p
+                    break
+        if failed == "cpu":
+            raise                     # the CPU lowering is the reference: a bug, not a platform
+        hint = ("" if platforms == ("cpu",) else
+                "; for a CPU-only export ask for it: --platforms=cpu (platforms=('cpu',))")
+        raise ExportError(f"bucket {bucket.name}: lowering for {failed} failed ({type(cause).__name__}: "
+                          f"{str(cause).strip()[:400]}){hint}") from e
     return bytes(exp.serialize()), tuple(exp.platforms)
 
 
 def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
                 *, impl: str = "flat") -> bytes:
-    """The same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops), bytes.
+    """The same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops), bytes; a
+    failure of the exporter is an :class:`ExportError` naming the format and the bucket.
 
     The function is traced to a jaxpr first and jax2onnx converts that jaxpr's primitives
     (gather, scatter-add, dot_general, ...): its own ``jnp.take`` override does not accept the
@@ -248,10 +269,15 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
     def replay(*xs):
         return tuple(eval_jaxpr(closed.jaxpr, closed.consts, *xs))
 
-    model = jax2onnx.to_onnx(replay, input_specs(layout, bucket), model_name="sfpnet",
-                             input_names=onnx_input_names(layout),
-                             output_names=["voxel_logits", "point_labels"])
-    return model.SerializeToString()
+    try:
+        model = jax2onnx.to_onnx(replay, input_specs(layout, bucket), model_name="sfpnet",
+                                 input_names=onnx_input_names(layout),
+                                 output_names=["voxel_logits", "point_labels"])
+        return model.SerializeToString()
+    except Exception as e:  # noqa: BLE001  (jax2onnx / protobuf errors, e.g. the 2 GiB cap)
+        raise ExportError(f"--format=onnx: bucket {bucket.name}: the ONNX export failed "
+                          f"({type(e).__name__}: {str(e).strip()[:300]}); export --format=jax "
+                          "alone, or see docs/deploy.md (ONNX)") from e
 
 
 def _storable(a: np.ndarray) -> np.ndarray:
@@ -289,36 +315,121 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                  ignore_label: int = 255, label_maps: Mapping[str, Any] | None = None,
                  source: str = "", dataset: str = "", scan_note: str = "",
                  model_config: Mapping[str, Any] | None = None, precompile: bool = False,
-                 log=print) -> dict:
+                 ratios: BucketRatios | None = None, log=print) -> dict:
     """Export ``variables`` to ``out``: ``bucket_<i>.jaxexport`` per bucket, the weights they
     share (``weights.npz``, :func:`weights_of`) and ``meta.json``.
 
     ``scanned``: host tables of frames that size the buckets (:func:`host.make_buckets`);
     ``capacities``: level-0 capacities (default: :func:`host.default_capacities` of the scan);
+    ``ratios``: size the buckets' other dimensions from these (:class:`host.BucketRatios`,
+    with ``capacities``) instead of the scan: ``scanned`` may then be empty (no frames read);
     ``formats``: ``jax`` always, ``onnx`` adds ``bucket_<i>.onnx`` (:func:`export_onnx`);
     ``precompile``: compile every bucket for this machine in a fresh runtime process
     (``Segmenter.warmup(save=True)``), saving the executables under ``out/aot`` (a later start
     on the same kind of machine and JAX version loads them: no compile, no lowering) and filling
     ``out/xla_cache`` (JAX's persistent compilation cache, the fallback).
+
+    Everything is written into a temporary sibling folder (``.<out>.partial-*``) that is renamed
+    to ``out`` at the end, so an export that fails or is interrupted leaves no folder that looks
+    complete, and an earlier export at ``out`` stays intact until the new one is whole (``out``
+    must be missing, empty or an export folder: it is replaced as a whole).
     Returns the meta dict written."""
     if len(class_names) != cfg.classes:
         raise UserInputError(f"{len(class_names)} class names for a model with {cfg.classes} classes")
+    if ratios is not None and not capacities:
+        raise UserInputError("bucket ratios need the level-0 capacities (--capacities)")
+    if ratios is None and not scanned:
+        raise UserInputError("no frames to size the capacity buckets from (give --capacities and "
+                             "--bucket_ratios to export without reading any)")
     layout = layout_of(cfg, tile)
     out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for derived in (AOT_DIR, "xla_cache"):        # compiled from the programs replaced here
-        shutil.rmtree(out / derived, ignore_errors=True)
+    _check_target(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # a sibling (same file system: the final rename is atomic); mkdir, not mkdtemp, so that the
+    # folder gets the umask's permissions rather than 0700
+    work = out.with_name(f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    work.mkdir()
+    try:
+        meta = _write_export(work, out, cfg, variables, layout, scanned=scanned,
+                             voxel_size=voxel_size, point_range=point_range,
+                             class_names=class_names, capacities=capacities, platforms=platforms,
+                             impl=impl, formats=formats, ignore_label=ignore_label,
+                             label_maps=label_maps, source=source, dataset=dataset,
+                             scan_note=scan_note, model_config=model_config,
+                             precompile=precompile, ratios=ratios, log=log)
+        _replace_folder(work, out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return meta
+
+
+def _check_target(out: pathlib.Path) -> None:
+    """:class:`UserInputError` unless ``out`` is missing, an empty folder or an export folder
+    (what :func:`export_model` may replace as a whole)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise UserInputError(f"{out}: exists and is not a folder; choose another output folder")
+    if any(out.iterdir()) and not (out / META_FILE).is_file():
+        raise UserInputError(f"{out}: a non-empty folder that is not an export (no {META_FILE}); "
+                             "the export replaces its output folder as a whole: choose a new one "
+                             "or empty it")
+
+
+def _replace_folder(work: pathlib.Path, out: pathlib.Path) -> None:
+    """Move the finished export ``work`` to ``out``: renamed into place, an earlier folder at
+    ``out`` renamed aside first (and put back if the rename fails) and then deleted."""
+    old = None
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        shutil.rmtree(old, ignore_errors=True)
+        out.rename(old)
+    try:
+        work.rename(out)
+    except BaseException:
+        if old is not None:
+            old.rename(out)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
+                  variables: Mapping[str, Any], layout: Layout, *, scanned: Sequence[Prepared],
+                  voxel_size: float, point_range: Sequence[float] | None,
+                  class_names: Sequence[str], capacities: Sequence[int] | None,
+                  platforms: Sequence[str], impl: str | Mapping[str, str] | None,
+                  formats: Sequence[str], ignore_label: int, label_maps: Mapping[str, Any] | None,
+                  source: str, dataset: str, scan_note: str,
+                  model_config: Mapping[str, Any] | None, precompile: bool,
+                  ratios: BucketRatios | None, log) -> dict:
+    """The files of :func:`export_model`, written into ``work`` (named as ``out`` in the log)."""
     rule = "given by --capacities"
     if not capacities:
         capacities = default_capacities([p.voxels[0] for p in scanned])
         rule = ("level-0 capacities: the median and 1.15x the maximum of the scanned frames' "
                 "voxel counts, rounded up to 256 (merged when within 20%)")
-    buckets = make_buckets(scanned, capacities, layout)
+    if ratios is not None:
+        buckets = buckets_from_ratios(capacities, ratios, layout)
+        other = (f"coarser levels' voxels, each rulebook's tiles and the points: the capacity times "
+                 f"the given ratios {ratios.to_json()} (no frames read)")
+    else:
+        buckets = make_buckets(scanned, capacities, layout)
+        other = ("coarser levels' voxels, each rulebook's tiles and the points: the capacity times "
+                 "the largest per-voxel ratio among the scanned frames of at least half the "
+                 "capacity (+5% on tiles)")
+    scan_stats = None
+    if scanned:
+        scan_stats = {"min": int(min(p.voxels[0] for p in scanned)),
+                      "median": float(np.median([p.voxels[0] for p in scanned])),
+                      "max": int(max(p.voxels[0] for p in scanned))}
     names, arrays, _ = weights_of(variables)
     keys = [f"w{i:04d}" for i in range(len(arrays))]
-    with open(out / WEIGHTS_FILE, "wb") as f:     # uncompressed: read back with one np.load
+    with open(work / WEIGHTS_FILE, "wb") as f:    # uncompressed: read back with one np.load
         np.savez(f, **{k: _storable(a) for k, a in zip(keys, arrays)})
-    weights = {"file": WEIGHTS_FILE, "bytes": (out / WEIGHTS_FILE).stat().st_size,
+    weights = {"file": WEIGHTS_FILE, "bytes": (work / WEIGHTS_FILE).stat().st_size,
+               "sha256": file_sha256(work / WEIGHTS_FILE),
                "arrays": len(arrays), "keys": keys, "names": names,
                "shapes": [list(a.shape) for a in arrays], "dtypes": [str(a.dtype) for a in arrays]}
     log(f"wrote {len(arrays)} weight arrays -> {out / WEIGHTS_FILE} ({weights['bytes'] / 2**20:.1f} MiB)")
@@ -326,12 +437,14 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     for i, b in enumerate(buckets):
         data, plats = export_bucket(cfg, variables, layout, b, platforms=platforms, impl=impl)
         name = f"bucket_{i}.jaxexport"
-        (out / name).write_bytes(data)
-        entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data)})
+        (work / name).write_bytes(data)
+        entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data),
+                        "sha256": hashlib.sha256(data).hexdigest()})
         if "onnx" in formats:
             onnx = export_onnx(cfg, variables, layout, b)
-            (out / f"bucket_{i}.onnx").write_bytes(onnx)
-            entries[-1].update(onnx_file=f"bucket_{i}.onnx", onnx_bytes=len(onnx))
+            (work / f"bucket_{i}.onnx").write_bytes(onnx)
+            entries[-1].update(onnx_file=f"bucket_{i}.onnx", onnx_bytes=len(onnx),
+                               onnx_sha256=hashlib.sha256(onnx).hexdigest())
             log(f"exported bucket {b.name} as ONNX -> {out / f'bucket_{i}.onnx'} ({len(onnx) / 2**20:.1f} MiB)")
         log(f"exported bucket {b.name}: {b.voxels[0]} voxels, {b.points} points -> {out / name} "
             f"({len(data) / 2**20:.1f} MiB, platforms {', '.join(plats)})")
@@ -344,36 +457,33 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         "input_channels": int(cfg.input_c), "num_classes": int(cfg.classes),
         "layout": layout.to_json(), "input_names": input_names(layout),
         "conv_impl": impl if isinstance(impl, str) else dict(impl or DEFAULT_IMPL),
+        "platforms": [str(p).lower() for p in platforms],
         "formats": list(formats), "onnx_inputs": onnx_input_names(layout) if "onnx" in formats else None,
         "weights": weights, "buckets": entries,
         "bucket_rule": {"capacities": rule,
-                        "other_dimensions": "coarser levels' voxels, each rulebook's tiles and the "
-                        "points: the capacity times the largest per-voxel ratio among the scanned "
-                        "frames of at least half the capacity (+5% on tiles)",
+                        "other_dimensions": other,
                         "matching": "a frame runs in the smallest bucket that holds all its "
                         "dimensions; one that fits none is an error (never truncated)",
                         "scan": scan_note, "scanned_frames": len(scanned),
-                        "scanned_level0_voxels": {
-                            "min": int(min(p.voxels[0] for p in scanned)),
-                            "median": float(np.median([p.voxels[0] for p in scanned])),
-                            "max": int(max(p.voxels[0] for p in scanned))}},
+                        "scanned_level0_voxels": scan_stats},
         "outputs": ["voxel_logits [V0, K] float32", "point_labels [P] int32"],
         "model_config": dict(model_config or dataclasses.asdict(cfg)),
         "source": source, "versions": _versions(),
     }
-    (out / META_FILE).write_text(json.dumps(meta, indent=1))
+    (work / META_FILE).write_text(json.dumps(meta, indent=1))
     if precompile:
         code = ("import sys; from sfpnet_jax.deploy import Segmenter; "
-                "print(Segmenter.load(sys.argv[1]).warmup(save=True))")
+                "print(Segmenter.load(sys.argv[1], compile_cache=True).warmup(save=True))")
         # the export folder's own cache (not one the calling process configured)
         env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-        r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True,
+        r = subprocess.run([sys.executable, "-c", code, str(work)], capture_output=True, text=True,
                            env=env)
         if r.returncode:
             raise RuntimeError(f"precompiling {out} failed:\n{r.stderr[-3000:]}")
-        saved = sorted((out / AOT_DIR).glob("*.xla"))
+        saved = sorted((work / AOT_DIR).glob("*.xla"))
         log(f"compiled {len(buckets)} bucket(s) in {float(r.stdout.split()[-1]):.1f} s: "
             f"{len(saved)} executable(s) saved under {out / AOT_DIR}, cache {out / 'xla_cache'}"
             + (f"\n{r.stderr.strip()[-1000:]}" if len(saved) < len(buckets) else ""))
+        meta = json.loads((work / META_FILE).read_text())     # + the executables' digests
     return meta
 
