@@ -127,7 +127,7 @@ def parent(which: str, args, tmp: pathlib.Path) -> dict:
     # what experiments.export --precompile does: compile every bucket in a fresh runtime
     # process, filling DIR/xla_cache and writing DIR/aot (the saved executables)
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    code = "import sys; from sfpnet_jax.deploy import Segmenter; print(Segmenter.load(sys.argv[1]).warmup(save=True))"
+    code = "import sys; from sfpnet_jax.deploy import Segmenter; print(Segmenter.load(sys.argv[1], compile_cache=True).warmup(save=True))"
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, env=env)
     if r.returncode:
@@ -149,7 +149,8 @@ def child(export_dir: str, frames_file: str, repeats: int, onnx: bool, full: boo
         frames = [z[k] for k in z.files]
     load_avg = os.getloadavg()[0]
     c0, t0 = time.process_time(), time.perf_counter()
-    seg = Segmenter.load(export_dir)
+    # the benchmark wrote these executables and this cache itself (scripts/bench_infer.py prepare)
+    seg = Segmenter.load(export_dir, trust_executables=True, compile_cache=True)
     t_load = time.perf_counter() - t0
     t0 = time.perf_counter()
     seg.segment(frames[0])
