@@ -4,9 +4,10 @@
 # bench_memory.py on the device (the paper step's compiled memory per lowering, and the step run
 # for real: peak device memory from memory_stats() and step time). Everything lands in $OUT
 # (logs and JSON); each part has its own time limit so that one hang does not take the rest.
-# SFPNET_DEVICE_CHECK_PARTS picks parts (default: tests,sparse,train,memory,memory_remat; the
+# SFPNET_DEVICE_CHECK_PARTS picks parts (default: tests,aot,sparse,train,memory,memory_remat; the
 # device tool's 600 s per call fits them when each stays under its limit, else run the parts in
-# two calls: SFPNET_DEVICE_CHECK_PARTS=tests,sparse,train then =memory,memory_remat).
+# two calls: SFPNET_DEVICE_CHECK_PARTS=tests,aot then =sparse,train,memory,memory_remat). The aot
+# part prints the device's peak memory and step time beside the deviceless prediction.
 #
 #   OUT=/some/folder bash scripts/device_check.sh            # on the lent machine
 #   OUT=/tmp/dc SFPNET_DEVICE_CHECK_QUICK=1 bash scripts/device_check.sh   # dry run on a CPU
@@ -40,12 +41,14 @@ fi
 python -c "import jax; print(jax.__version__, jax.default_backend(), jax.devices())" \
     | tee -a "$OUT/machine.txt"
 
-parts="${SFPNET_DEVICE_CHECK_PARTS:-tests,sparse,train,memory,memory_remat}"
+parts="${SFPNET_DEVICE_CHECK_PARTS:-tests,aot,sparse,train,memory,memory_remat}"
 want() { [[ ",$parts," == *",$1,"* ]]; }
 
 if [ "$quick" = 1 ]; then
     want tests && part flat_tests 300 python -m pytest -q -p no:cacheprovider tests/test_sparse_ops.py -k "flat and dense"
     want tests && part accel_tests 300 python -m pytest -q -p no:cacheprovider tests/test_accelerator_lowering.py -k "oracle and chunked"
+    want aot && part aot_on_device 400 python scripts/aot_check.py --on-device --config default --points 30k:1 \
+        --steps 1 --predicted docs/aot_check_default.json --json "$OUT/aot_on_device.json"
     want sparse && part bench_sparse 300 python scripts/bench_sparse.py --quick --no-spconv --json "$OUT/bench_sparse.json"
     want train && part bench_train 400 python scripts/bench_train.py --configs default --steps 2 --json "$OUT/bench_train.json"
     want memory && part bench_memory 1500 python scripts/bench_memory.py --config default --points 30k:1 \
@@ -55,6 +58,11 @@ if [ "$quick" = 1 ]; then
 else
     want tests && part flat_tests 100 python -m pytest -q -p no:cacheprovider tests/test_sparse_ops.py tests/test_sparse_perf_invariants.py -k flat
     want tests && part accel_tests 100 python -m pytest -q -p no:cacheprovider tests/test_accelerator_lowering.py
+    # the paper batch (8 x ~115k voxels) compiled and run here, float32 and bfloat16: the device's
+    # peak memory, step time and kernels launched next to the deviceless prediction of
+    # scripts/aot_check.py (docs/aot_check.json) and its roofline bound (docs/accelerators.md)
+    want aot && part aot_on_device 300 python scripts/aot_check.py --on-device --config paper --points 115k:8 \
+        --remat norm --dtype float32,bfloat16 --steps 3 --predicted docs/aot_check.json --json "$OUT/aot_on_device.json"
     want sparse && part bench_sparse 90 python scripts/bench_sparse.py --channels 32,64,128 --json "$OUT/bench_sparse.json"
     want train && part bench_train 150 python scripts/bench_train.py --configs paper,default --steps 5 --json "$OUT/bench_train.json"
     # the paper step at ~30k and ~115k voxels, one frame, run on the device: real peak memory and

@@ -709,7 +709,8 @@ def _chunked_conv_bwd(num_out, center, chunk_bytes, grouped, res, g):
 _chunked_conv.defvjp(_chunked_conv_fwd, _chunked_conv_bwd)
 
 
-def _flat_conv(x, w, in_rows, out_rows, kernel, num_out):
+def _flat_conv(x, w, in_rows, out_rows, kernel, num_out, rounded: bool = True):
+    """All tiles at once under plain autodiff; ``rounded=False`` returns the accumulator."""
     tile = in_rows.shape[1]
     # bf16 inputs: the rounded values multiplied in float32 (exact products, float32 sums), so
     # that autodiff's transposed products (dx, dW) sum in float32 too; a preferred float32
@@ -720,7 +721,7 @@ def _flat_conv(x, w, in_rows, out_rows, kernel, num_out):
     y = jnp.einsum("tnc,tcd->tnd", xg, w.astype(x.dtype).astype(dt)[kernel])
     acc = jnp.zeros((num_out + tile, w.shape[-1]), dt)     # [T, tile, D] summed in dt
     acc = acc.at[out_rows.reshape(-1)].add(y.reshape(-1, y.shape[-1]))
-    return acc[:num_out].astype(x.dtype)
+    return acc[:num_out].astype(x.dtype) if rounded else acc[:num_out]
 
 
 def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: int,
@@ -774,11 +775,16 @@ def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, spec: KernelS
     elif fused and kind in ("chunked", "grouped"):
         out = _chunked_conv(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel,
                             x.shape[0], int(center), chunk_bytes, kind == "grouped")
-    else:
-        out = dense_matmul(x, weight[center])
-        if weight.shape[0] > 1:
+    else:      # centre tap and the rest summed in the accumulation dtype, rounded once
+        dt = acc_dtype(x)
+        out = jnp.dot(x, weight[center].astype(x.dtype), preferred_element_type=dt)
+        if weight.shape[0] > 1 and kind == "flat" and fused:
+            out = out + _flat_conv(x, weight, rulebook.in_rows, rulebook.out_rows, rulebook.kernel,
+                                   x.shape[0], rounded=False)
+        elif weight.shape[0] > 1:
             out = out + sparse_conv(x, weight, rulebook, x.shape[0], impl=kind,
-                                    chunk_bytes=chunk_bytes)
+                                    chunk_bytes=chunk_bytes).astype(dt)
+        out = out.astype(x.dtype)
     if bias is not None:
         out = out + bias
     return out
