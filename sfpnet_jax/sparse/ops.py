@@ -647,11 +647,14 @@ def _chunked_backward(x, w, in_rows, out_rows, kernel, g, dx0, dw0, chunk_bytes,
     dt = dx0.dtype                               # the accumulation dtype (float32 for bf16)
     chunks = _chunked_setup(x, w, in_rows, out_rows, kernel, g.shape[0], chunk_bytes, grouped)
     m = chunks.m
+    # The gathers of x depend only on the forward pass; made from rows that depend on g, they
+    # cannot be scheduled (and held) before this layer's gradient exists (zero_after).
+    anchor = zero_after(g, in_rows.dtype)
 
     def body(carry, i):
         dx, dw = carry
         ir, orr, k = chunks(i)
-        rows_in = ir.reshape(-1)
+        rows_in = ir.reshape(-1) + anchor
         xg = _gather_any(x, rows_in)                                             # [m * tile, C]
         gg = _gather_any(g, orr.reshape(-1))                                     # [m * tile, D]
         if grouped:
