@@ -17,6 +17,7 @@ from __future__ import annotations
 from absl import flags
 
 from experiments import common
+from sfpnet_jax.data import BadFrame, SkipLog
 from sfpnet_jax.errors import UserInputError
 
 FORMATS = ("jax", "onnx")
@@ -85,10 +86,16 @@ def main(argv=None) -> int:
     layout = ex.layout_of(model_cfg, int(config.tile))
     point_range = tuple(config.point_range) or None
     scanned = []
+    skips = SkipLog.of(dataset)      # a bad frame (on_bad_frame=skip) sizes no bucket
     for i in range(n):
-        frame = dataset[i]
+        frame = dataset.read(i) if hasattr(dataset, "read") else dataset[i]
+        if isinstance(frame, BadFrame):
+            skips.add_bad(frame)
+            continue
         scanned.append(host.prepare(frame.points, layout, voxel_size=float(config.voxel_size),
                                     point_range=point_range, where=frame.path or frame.frame_id))
+    if not scanned:
+        raise UserInputError(f"split {split!r}: every scanned frame is bad ({skips.summary()})")
     table = getattr(dataset, "label_table", None)
     label_maps = {}
     if table is not None:
@@ -103,6 +110,7 @@ def main(argv=None) -> int:
         ignore_label=info.ignore_label, label_maps=label_maps, source=str(source),
         dataset=config.dataset, scan_note=f"{n} frames of split {split!r}")
     print(f"wrote {len(meta['buckets'])} bucket(s) and meta.json under {args.out}")
+    print(skips.summary())
     return 0
 
 

@@ -65,7 +65,8 @@ def inspect(ds, voxel_size: float, max_frames: int = 500, out=None) -> dict:
     labelled_frames = 0
     nonfinite: list[tuple[str, int, int]] = []   # (frame path, points with NaN/inf, of them in xyz)
     skips = SkipLog.of(ds)
-    read = getattr(ds, "read", ds.__getitem__)      # under the dataset's on_bad_frame policy
+    # under the dataset's on_bad_frame policy, except that NaN/inf points are counted, not skipped
+    read = (lambda i: ds.read(i, finite=False)) if hasattr(ds, "read") else ds.__getitem__
     t0 = time.perf_counter()
     for i in idx:
         f = read(int(i))

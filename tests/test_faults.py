@@ -20,8 +20,8 @@ from sfpnet_jax.errors import ConfigError, UserInputError
 UNKNOWN_RAW_ID = 7777
 
 
-def tiny_config(root: str, **over):
-    c = common.load_config("synthetic")
+def tiny_config(root: str, name: str = "synthetic", **over):
+    c = common.load_config(name)
     c.data_root = root
     c.voxel_size = 0.4
     c.model.m = 8
@@ -456,3 +456,134 @@ def test_train_command_skips_and_reports_bad_frames(bad_root, tmp_path, capsys):
     assert "bad frames" in out and "skipped 2 bad frame(s)" in out, out      # the val frame and the train one
     assert val_ds._item_path(val_ds._items[bad["val"][0]]) in out
     assert train_ds._item_path(train_ds._items[bad["train"][0]]) in out
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 38, item 5: a frame with a NaN/inf coordinate or feature is a bad frame under either
+# policy, in the reader, through the worker processes and through predict
+
+
+def _kitti_root(path: pathlib.Path) -> pathlib.Path:
+    """A SemanticKITTI-layout root: train = sequence 00 (3 frames), val = sequence 08 (3)."""
+    write_synthetic(str(path), lidar="spinning", num_frames=6, seed=5, val_fraction=0.5)
+    (path / "sequences" / "01").rename(path / "sequences" / "08")
+    return path
+
+
+@pytest.fixture(scope="module")
+def kitti_clean(tmp_path_factory) -> pathlib.Path:
+    return _kitti_root(tmp_path_factory.mktemp("kitti") / "clean")
+
+
+NONFINITE = {"nan_xyz": (1, np.nan, "NaN/inf coordinates"),      # column, value, what the error says
+             "nan_feature": (3, np.nan, "a NaN/inf feature 'remission'"),
+             "inf_feature": (3, np.inf, "a NaN/inf feature 'remission'")}
+
+
+def _poison(root: pathlib.Path, tmp_path: pathlib.Path, kind: str, seq: str = "08", frame: int = 1):
+    """A copy of ``root`` whose scan ``frame`` of ``seq`` holds one non-finite value (row 3)."""
+    import shutil
+
+    col, value, _ = NONFINITE[kind]
+    out = tmp_path / f"{kind}_{seq}"
+    shutil.copytree(root, out)
+    scan = out / "sequences" / seq / "velodyne" / f"{frame:06d}.bin"
+    pts = np.fromfile(scan, np.float32).reshape(-1, 4)
+    pts[3, col] = value
+    pts.tofile(scan)
+    return out, str(scan)
+
+
+@pytest.mark.parametrize("kind", sorted(NONFINITE))
+def test_nonfinite_frame_is_a_bad_frame_of_the_reader(kitti_clean, tmp_path, kind):
+    from sfpnet_jax.data import SemanticKITTI
+
+    root, scan = _poison(kitti_clean, tmp_path, kind)
+    what = NONFINITE[kind][2]
+    with pytest.raises(DatasetError, match=rf"{scan}: frame seq08/000001: 1 point\(s\) have {what} \(first at row 3\)"):
+        SemanticKITTI(str(root), "val").read(1)              # before: the frame, NaN and all
+    ds = SemanticKITTI(str(root), "val", on_bad_frame="skip")
+    got = ds.read(1)
+    assert isinstance(got, BadFrame) and got.index == 1 and got.path == scan and what in got.reason
+    assert ds.read(0).frame_id == "seq08/000000" and ds.read(2).frame_id == "seq08/000002"
+    assert not np.isfinite(ds[1].points).all()               # dataset[i] is the frame as stored
+    assert not np.isfinite(ds.read(1, finite=False).points).all()     # what inspect_data counts
+
+
+def test_eval_workers_skip_or_name_the_nonfinite_frame(kitti_clean, tmp_path):
+    """Through a grain worker (a feature: the training test below)."""
+    kind = "nan_xyz"
+    root, scan = _poison(kitti_clean, tmp_path, kind)
+    config = tiny_config(str(root), name="semantickitti")
+    mcfg = common.model_config(config)
+    ds = common.make_dataset(config, "val")
+    skips = SkipLog()
+    got = list(pipeline.eval_batches(ds, config, mcfg, 1, num_workers=1, skips=skips))  # a grain worker
+    assert [i for _, idx in got for i in idx] == [0, 2]      # before (nan_xyz): VoxelizationError
+    assert skips.entries[0][0] == scan and NONFINITE[kind][2] in skips.summary()
+    config.dataset_kwargs.on_bad_frame = "raise"
+    ds = common.make_dataset(config, "val")
+    with pytest.raises(DatasetError, match=rf"{scan}: frame seq08/000001"):
+        list(pipeline.eval_batches(ds, config, mcfg, 1, num_workers=1))
+
+
+def test_training_batches_drop_the_frame_with_a_nan_feature(kitti_clean, tmp_path):
+    root, scan = _poison(kitti_clean, tmp_path, "nan_feature", seq="00", frame=2)
+    ds = common.make_dataset(tiny_config(str(root), name="semantickitti"), "train")
+    config = tiny_config(str(root), name="semantickitti", batch_size=len(ds))
+    skips = SkipLog()
+    it = pipeline.train_batches(ds, config, common.model_config(config), 1, 0, num_workers=1, skips=skips)
+    b0 = next(it)
+    it.close()
+    assert np.isfinite(np.asarray(b0.feats)).all()          # before: the NaN reached the loss
+    assert _real_frames(b0) == len(ds) - 1 and [p for p, _ in skips.entries] == [scan]
+
+
+def test_voxelizer_rejection_is_a_bad_frame_under_skip():
+    from sfpnet_jax.sparse.voxelize import VoxelizationError
+
+    frame = pipeline.Frame(points=np.array([[0, 0, 0], [3e9, 0, 0]], np.float32), labels=None,
+                           frame_id="f", path="/d/f.bin")          # voxel coordinates past int32
+    vox = pipeline.Voxelizer(0.1, False)
+    with pytest.raises(VoxelizationError, match="/d/f.bin"):
+        pipeline.FrameTransform(None, vox).random_map((4, frame), np.random.default_rng(0))
+    index, bad = pipeline.FrameTransform(None, vox, skip_bad=True).random_map((4, frame), np.random.default_rng(0))
+    assert index == 4 and isinstance(bad, BadFrame) and bad.path == "/d/f.bin" and "int32" in bad.reason
+
+
+@pytest.fixture(scope="module")
+def kitti_workdir(kitti_clean, tmp_path_factory) -> pathlib.Path:
+    """A workdir holding an untrained checkpoint of the tiny model on SemanticKITTI."""
+    from sfpnet_jax.train import config as config_lib
+    from sfpnet_jax.train.checkpoint import CheckpointManager
+    from sfpnet_jax.train.state import create_train_state
+
+    config = tiny_config(str(kitti_clean), name="semantickitti")
+    config.dataset_kwargs.on_bad_frame = "raise"        # workers: the eval_batches test above
+    wd = tmp_path_factory.mktemp("kwd")
+    config_lib.save_config(wd, config)
+    optimizer, _ = config_lib.make_optimizer_for(config, 4)
+    state = create_train_state(common.model_config(config), optimizer, 0)
+    with CheckpointManager(str(wd), async_save=False) as mgr:
+        mgr.save(0, state, meta={"step": 0}, force=True)
+    return wd
+
+
+def test_predict_skips_or_names_the_nonfinite_frame(kitti_clean, kitti_workdir, tmp_path, capsys):
+    """The issue's command: a val split of three frames, the second with a NaN coordinate, then
+    with an inf feature (before: the first stopped with the voxelizer's error and wrote nothing,
+    the second wrote a prediction of the inf frame under the default policy)."""
+    from experiments import predict
+
+    for kind in ("nan_xyz", "inf_feature"):
+        root, scan = _poison(kitti_clean, tmp_path, kind)
+        argv = ["--workdir", str(kitti_workdir), f"--data_root={root}", "--split=val"]
+        out = tmp_path / f"pred_{kind}"
+        err = io.StringIO()
+        assert run(lambda: predict.main(argv + [f"--out={out}"]), stderr=err) == 2
+        assert err.getvalue().startswith(f"error: {scan}: frame seq08/000001: 1 point(s) have")
+        assert not (out / "sequences" / "08" / "predictions" / "000001.label").exists()
+        capsys.readouterr()
+        assert predict.main(argv + [f"--out={out}", "--config.dataset_kwargs.on_bad_frame=skip"]) == 0
+        assert sorted(p.name for p in out.rglob("*.label")) == ["000000.label", "000002.label"]
+        assert f"skipped 1 bad frame(s): {scan} (" in capsys.readouterr().out

@@ -21,6 +21,7 @@ from .base import (
     LidarDataset,
     SkipLog,
     count_voxels,
+    nonfinite_problem,
 )
 from .nuscenes import NUSCENES_INFO, NuScenes
 from .palette import default_palette
@@ -123,6 +124,7 @@ __all__ = [
     "ensure_synthetic",
     "get_dataset",
     "get_info",
+    "nonfinite_problem",
     "simulate_frame",
     "simulate_scan",
     "synthetic_info",

@@ -327,14 +327,22 @@ class SkipLog:
 
     def summary(self, show: int = 3) -> str:
         """``'skipped 0 bad frames'`` or ``'skipped N bad frame(s): PATH (reason); ...'``
-        (the first ``show`` by path, reasons cut to one line)."""
+        (the first ``show`` by path, reasons cut to one line, without the path they start with)."""
         if not self._entries:
             return "skipped 0 bad frames"
-        items = [f"{p} ({r.strip().splitlines()[0][:160] if r.strip() else '?'})"
-                 for p, r in list(self._entries.items())[:show]]
+        items = [f"{p} ({_short_reason(p, r)})" for p, r in list(self._entries.items())[:show]]
         more = len(self._entries) - len(items)
         return (f"skipped {len(self._entries)} bad frame(s): " + "; ".join(items)
                 + (f"; and {more} more" if more > 0 else ""))
+
+
+def _short_reason(path: str, reason: str) -> str:
+    """``reason``'s first line, at most 160 characters, less a leading ``'PATH: '`` (the
+    readers' errors name the file, which the summary already shows)."""
+    r = reason.strip()
+    if r.startswith(path + ": "):
+        r = r[len(path) + 2:]
+    return r.splitlines()[0][:160] if r else "?"
 
 
 class LidarDataset(Sequence):
@@ -356,6 +364,9 @@ class LidarDataset(Sequence):
         instead, which the pipeline drops from its batch and reports to the parent
         (:class:`SkipLog`). If every frame fails the cheap checks, :class:`DatasetError` is
         raised.
+
+    A frame with a NaN/inf coordinate or feature is a bad frame of :meth:`read` under either
+    policy (``dataset[i]`` returns it as it is).
     """
 
     info: DatasetInfo
@@ -451,17 +462,27 @@ class LidarDataset(Sequence):
             return [self[j] for j in range(*i.indices(len(self)))]
         return self._load(self._items[self._index(i)])
 
-    def read(self, i: int) -> "Frame | BadFrame":
+    def read(self, i: int, *, finite: bool = True) -> "Frame | BadFrame":
         """Frame ``i`` under the ``on_bad_frame`` policy: with ``'skip'`` a frame that does not
         read back is a :class:`BadFrame` (its own index, file and reason), never another
-        frame; with ``'raise'`` its :class:`DatasetError`."""
+        frame; with ``'raise'`` its :class:`DatasetError`.
+
+        With ``finite`` (the default; what training, evaluation, prediction and export read) a
+        frame with a NaN/inf coordinate or feature is a bad frame too (:func:`nonfinite_problem`):
+        it would stop the voxelizer in a worker process, or turn the loss or the logits into NaN.
+        ``finite=False`` returns such a frame as it is (``inspect_data`` counts its points)."""
         i = self._index(i)
-        if self.on_bad_frame == "raise":
-            return self._load(self._items[i])
+        item = self._items[i]
         try:
-            return self._load(self._items[i])
+            frame = self._load(item)
+            problem = nonfinite_problem(frame.points, self.info.feature_names) if finite else None
+            if problem:
+                raise DatasetError(f"{frame.path or self._item_path(item)}: frame {frame.frame_id}: {problem}")
         except DatasetError as e:
-            return BadFrame(i, self._item_path(self._items[i]), str(e))
+            if self.on_bad_frame == "raise":
+                raise
+            return BadFrame(i, self._item_path(item), str(e))
+        return frame
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
@@ -474,6 +495,27 @@ class LidarDataset(Sequence):
 # --------------------------------------------------------------------------
 # Helpers shared by the readers
 # --------------------------------------------------------------------------
+
+
+def nonfinite_problem(points: np.ndarray, feature_names: Sequence[str] = ()) -> str | None:
+    """Why ``points`` ([P, 3+F]) cannot be fed to the model, or None: the number of points with a
+    NaN/inf coordinate and, per feature column (named by ``feature_names``), with a NaN/inf
+    value, each with its first row. One vectorised pass; None for an all-finite frame."""
+    finite = np.isfinite(points)
+    if finite.all():
+        return None
+    parts = []
+    bad_xyz = ~finite[:, :3].all(axis=1)
+    if bad_xyz.any():
+        parts.append(f"{int(bad_xyz.sum())} point(s) have NaN/inf coordinates "
+                     f"(first at row {int(np.flatnonzero(bad_xyz)[0])})")
+    for c in range(3, points.shape[1]):
+        bad = ~finite[:, c]
+        if bad.any():
+            name = feature_names[c - 3] if c - 3 < len(feature_names) else f"column {c}"
+            parts.append(f"{int(bad.sum())} point(s) have a NaN/inf feature {name!r} "
+                         f"(first at row {int(np.flatnonzero(bad)[0])})")
+    return "; ".join(parts)
 
 
 def layout_error(what: str, root: str, layout: str, hint: str = "") -> DatasetError:

@@ -14,7 +14,10 @@ Bad frames: frames are read with the dataset's ``on_bad_frame`` policy
 (:meth:`~sfpnet_jax.data.base.LidarDataset.read`). Under ``'skip'`` a frame that does not read
 back travels through the workers as a :class:`~sfpnet_jax.data.base.BadFrame`; it is dropped
 from its batch (its slot stays empty padding: no other frame takes its place or its index) and
-the parent records it in the :class:`~sfpnet_jax.data.base.SkipLog` given as ``skips``.
+the parent records it in the :class:`~sfpnet_jax.data.base.SkipLog` given as ``skips``. A frame
+with a NaN/inf coordinate or feature is such a frame (``read`` checks it), and so, under
+``'skip'``, is one the voxelizer rejects; under ``'raise'`` both stop the run with the error
+naming the frame's file.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.sparse.batch import (CapacityPolicy, FrameVoxels, SparseBatch, build_batch,
                                      stack_for_devices)
 from sfpnet_jax.sparse.tables import DEFAULT_TILE
-from sfpnet_jax.sparse.voxelize import Voxels, voxelize
+from sfpnet_jax.sparse.voxelize import VoxelizationError, Voxels, voxelize
 
 __all__ = ["Augment", "Voxelizer", "Packer", "FrameTransform", "PackedBatch", "policy_from_config",
            "packer", "steps_per_epoch", "train_batches", "eval_batches", "single_frame_batch"]
@@ -167,12 +170,18 @@ class PolicySource:
 
 class FrameTransform(grain.transforms.RandomMap):
     """(index, Frame) -> (index, FrameVoxels) with augmentation (grain random map: seeded per
-    element); a :class:`BadFrame` passes through unchanged."""
+    element); a :class:`BadFrame` passes through unchanged. With ``skip_bad`` (the dataset's
+    ``on_bad_frame='skip'``) a frame the voxelizer rejects (:class:`VoxelizationError`: e.g.
+    voxel coordinates past int32) becomes a :class:`BadFrame` too, instead of stopping the
+    worker process; the config's voxel fields are validated before, so such an error is the
+    frame's."""
 
-    def __init__(self, augment: Augment | None, voxelizer: Voxelizer, flip_type: int | None = None):
+    def __init__(self, augment: Augment | None, voxelizer: Voxelizer, flip_type: int | None = None,
+                 skip_bad: bool = False):
         self.augment = augment
         self.voxelizer = voxelizer
         self.flip_type = flip_type
+        self.skip_bad = bool(skip_bad)
 
     def random_map(self, element: tuple[int, Frame | BadFrame], rng: np.random.Generator
                    ) -> tuple[int, FrameVoxels | BadFrame]:
@@ -182,7 +191,17 @@ class FrameTransform(grain.transforms.RandomMap):
         points = frame.points
         if self.augment is not None:
             points = self.augment(points, rng, self.flip_type)
-        return index, self.voxelizer(frame, points, rng)
+        try:
+            return index, self.voxelizer(frame, points, rng)
+        except VoxelizationError as e:
+            if not self.skip_bad:
+                raise
+            return index, BadFrame(index, frame.path or frame.frame_id, str(e))
+
+
+def _skips_bad(dataset) -> bool:
+    """Whether ``dataset`` reads under ``on_bad_frame='skip'``."""
+    return getattr(dataset, "on_bad_frame", "raise") == "skip"
 
 
 class PackedBatch(NamedTuple):
@@ -397,7 +416,7 @@ def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, st
     aug = Augment.from_config(config.augment)
     vox = Voxelizer(float(config.voxel_size), True, int(config.voxel_max), tuple(config.point_range))
     element = TrainElement(dataset, int(config.seed), spe, local, shard, num_shards,
-                           FrameTransform(aug, vox), pack)
+                           FrameTransform(aug, vox, skip_bad=_skips_bad(dataset)), pack)
     ds = grain.MapDataset.range(int(start_step), _ENDLESS).map(element)
     it = _prefetch(ds, config.num_workers if num_workers is None else num_workers, config,
                    read_ahead=max(2, int(config.prefetch)))
@@ -426,7 +445,8 @@ def eval_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, vot
         aug = dataclasses.replace(Augment.from_config(config.augment), flip=True)
         flip = vote % 4
     src = grain.MapDataset.source(PolicySource(dataset))[:n]
-    ds = src.random_map(FrameTransform(aug, vox, flip), seed=int(config.seed) + 7919 * vote)
+    ds = src.random_map(FrameTransform(aug, vox, flip, skip_bad=_skips_bad(dataset)),
+                        seed=int(config.seed) + 7919 * vote)
     ds = ds.batch(config.batch_size, drop_remainder=False, batch_fn=list).map(pack)
     it = _prefetch(ds, config.num_workers if num_workers is None else num_workers, config)
     for packed in _iterate(it):
