@@ -7,10 +7,14 @@
 ``--exported``: an export folder (``experiments.export``) run by ``sfpnet_jax.deploy.Segmenter``
 (no model code, no checkpoint; the same files; TTA is not supported there).
 
+Each reader writes its own layout (``dataset.write_prediction``; docs/datasets.md, "Predictions"):
+
 * SemanticKITTI / S.MID / synthetic: ``OUT/sequences/NN/predictions/XXXXXX.label`` (uint32 raw
   ids through the inverse learning map).
 * nuScenes-lidarseg: ``OUT/lidarseg/<split>/<sample_data token>_lidarseg.bin`` (uint8 class
   index 1..16) and ``OUT/<split>/submission.json`` (the challenge's meta block).
+* PandaSet: ``OUT/<seq>/predictions/NN.npy`` (uint8 PandaSet class id per row of ``lidar/NN``,
+  0 on the other sensor's rows; ``np.load(allow_pickle=False)``).
 """
 
 from __future__ import annotations
@@ -24,15 +28,13 @@ import numpy as np
 
 from experiments import common
 from sfpnet_jax.data import BadFrame, SkipLog
+from sfpnet_jax.data.nuscenes import write_lidarseg_prediction, write_submission_meta
 from sfpnet_jax.train.evaluator import predict_frames
 
 
 def write_nuscenes(out: pathlib.Path, split: str, frame_id: str, labels: np.ndarray) -> pathlib.Path:
-    token = frame_id.split("/")[-1]
-    path = out / "lidarseg" / split / f"{token}_lidarseg.bin"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    (labels.astype(np.uint8) + 1).tofile(path)          # the challenge's 16 classes are 1..16
-    return path
+    """nuScenes' lidarseg file of one frame (the layout of ``NuScenes.write_prediction``)."""
+    return pathlib.Path(write_lidarseg_prediction(str(out), split, frame_id, labels))
 
 
 def define_flags(fv: flags.FlagValues) -> None:
@@ -103,10 +105,8 @@ def predict_exported(args) -> int:
 
 
 def write_nuscenes_meta(out: pathlib.Path, split: str) -> None:
-    meta = {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False,
-                     "use_map": False, "use_external": False}}
-    (out / split).mkdir(parents=True, exist_ok=True)
-    (out / split / "submission.json").write_text(json.dumps(meta, indent=1))
+    """nuScenes' ``submission.json`` (the layout of ``NuScenes.finish_predictions``)."""
+    write_submission_meta(str(out), split)
 
 
 def main(argv=None) -> int:
@@ -120,18 +120,9 @@ def main(argv=None) -> int:
     skips = SkipLog.of(dataset)      # a frame skipped as bad gets no prediction file
     for i, probs in predict_frames(config, model_cfg, variables, dataset, votes=args.tta,
                                    max_frames=args.max_frames, skips=skips):
-        labels = probs.argmax(-1)
-        frame_id = dataset.frame_ids[i]
-        if config.dataset == "nuscenes":
-            write_nuscenes(out, args.split, frame_id, labels)
-        else:
-            dataset.write_prediction(str(out), frame_id, labels)
+        dataset.write_prediction(str(out), dataset.frame_ids[i], probs.argmax(-1))
         n += 1
-    if config.dataset == "nuscenes":
-        meta = {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False,
-                         "use_map": False, "use_external": False}}
-        (out / args.split).mkdir(parents=True, exist_ok=True)
-        (out / args.split / "submission.json").write_text(json.dumps(meta, indent=1))
+    dataset.finish_predictions(str(out))
     print(f"wrote predictions for {n} frames under {out}")
     print(skips.summary())
     return 0

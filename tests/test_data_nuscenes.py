@@ -222,3 +222,25 @@ def test_bad_category_tables(tmp_path):
     json.dump(cats, open(cpath, "w"))
     with pytest.raises(DatasetError, match="unknown lidarseg category 'vehicle.hovercraft'"):
         NuScenes(root, "train", cache_index=False)
+
+
+def test_predictions_in_the_lidarseg_challenge_layout(tmp_path):
+    """nuScenes predictions: OUT/lidarseg/<split>/<sample_data token>_lidarseg.bin, uint8 class
+    index 1..16 per point in scan order, and OUT/<split>/submission.json (issue 38 item 4)."""
+    root = str(tmp_path / "nus")
+    make_nuscenes(root, "v1.0-test", ["scene-0077"], frames_per_scene=2, labelled=False, seed=1)
+    ds = NuScenes(root, "test", cache_index=False)
+    out = str(tmp_path / "pred")
+    pred = np.arange(ds[1].num_points) % len(NUSCENES_CLASSES)
+    path = ds.write_prediction(out, ds.frame_ids[1], pred)
+    token = ds.sample_data_tokens[1]
+    assert path == os.path.join(out, "lidarseg", "test", f"{token}_lidarseg.bin")
+    got = np.fromfile(path, np.uint8)
+    assert got.shape == (ds[1].num_points,) and got.min() >= 1 and got.max() <= 16
+    np.testing.assert_array_equal(got, pred + 1)
+    assert [NUSCENES_CLASSES[i - 1] for i in got[:3]] == ["barrier", "bicycle", "bus"]
+    (meta,) = ds.finish_predictions(out)
+    assert meta == os.path.join(out, "test", "submission.json")
+    assert json.load(open(meta))["meta"]["use_lidar"] is True
+    with pytest.raises(DatasetError, match="outside"):
+        ds.write_prediction(out, ds.frame_ids[1], pred + 16)

@@ -373,3 +373,56 @@ def test_pandas_1_0_5_frame_through_reader(tmp_path, lidar_name):
     np.testing.assert_allclose(f.points[:, 3], cols["i"][keep], rtol=1e-6)
     exp = PandaSet(str(r), "all").label_table("001").to_class(cls[keep])
     np.testing.assert_array_equal(f.labels, exp)
+
+
+def test_predictions_one_file_per_frame_aligned_with_the_lidar_rows(root, tmp_path):
+    """PandaSet predictions: OUT/<seq>/predictions/NN.npy, uint8 PandaSet class id per row of
+    lidar/NN (0 on the other sensor's rows), readable with allow_pickle=False (issue 38 item 4:
+    before, PandaSet had no write_prediction)."""
+    r, truth = root
+    ds = PandaSet(r, "val")
+    out = str(tmp_path / "pred")
+    for i, fid in enumerate(ds.frame_ids):
+        seq, k = fid.split("/")
+        _, d, cls = truth[(seq, int(k))]
+        f = ds[i]
+        pred = np.where(f.labels == 255, 0, f.labels)
+        path = ds.write_prediction(out, fid, pred)
+        assert path == os.path.join(out, seq, "predictions", f"{k}.npy")
+        got = np.load(path, allow_pickle=False)
+        assert got.dtype == np.uint8 and got.shape == (len(d),)     # one per lidar row, as semseg
+        assert (got[d == 0] == 0).all()
+        np.testing.assert_array_equal(ds.label_table(seq).to_class(got[d == 1]), pred)
+        ids = got[d == 1]
+        keep = f.labels != 255          # an ignored point is predicted as class 0 above
+        np.testing.assert_array_equal(ds.label_table(seq).to_class(cls[d == 1])[keep], f.labels[keep])
+        assert set(ids.tolist()) <= set(PANDASET_CLASS_IDS)
+    with pytest.raises(DatasetError, match="predictions for the"):
+        ds.write_prediction(out, ds.frame_ids[0], np.zeros(3, np.int64))
+
+
+def test_predict_command_on_pandaset(root, tmp_path, capsys):
+    """``python -m experiments.predict --dataset=pandaset ...`` writes one file per frame
+    (before: AttributeError: 'PandaSet' object has no attribute 'write_prediction')."""
+    from experiments import common, predict
+    from sfpnet_jax.train import config as config_lib
+    from sfpnet_jax.train.checkpoint import CheckpointManager
+    from sfpnet_jax.train.state import create_train_state
+
+    r, _ = root
+    c = common.load_config("pandaset")
+    c.data_root, c.voxel_size, c.batch_size, c.num_workers, c.shape_warmup_batches = r, 2.0, 2, 0, 1
+    c.model.m, c.model.layers, c.model.unet_layers, c.model.block_reps = 8, (8, 12, 16), (1, 2, 3), 1
+    c.model.drop_path_rate = 0.0
+    wd = tmp_path / "wd"
+    config_lib.save_config(wd, c)
+    optimizer, _ = config_lib.make_optimizer_for(c, 4)
+    with CheckpointManager(str(wd), async_save=False) as mgr:
+        mgr.save(0, create_train_state(common.model_config(c), optimizer, 0), meta={"step": 0}, force=True)
+    out = tmp_path / "pred"
+    assert predict.main([f"--workdir={wd}", "--dataset=pandaset", f"--data_root={r}", "--split=val",
+                         f"--out={out}"]) == 0
+    ds = PandaSet(r, "val")
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*.npy")) == \
+        sorted(os.path.join(f.split("/")[0], "predictions", f.split("/")[1] + ".npy") for f in ds.frame_ids)
+    assert f"wrote predictions for {len(ds)} frames" in capsys.readouterr().out

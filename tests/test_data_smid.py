@@ -82,3 +82,17 @@ def test_errors(tmp_path, root):
         f.write(b"\1")
     with pytest.raises(DatasetError, match="truncated"):
         SMID(r, "val")[0]
+
+
+def test_predictions_in_the_kitti_layout_with_smid_raw_ids(root, tmp_path):
+    """S.MID's layout is SemanticKITTI's (scans under hybrid/): predictions are
+    OUT/sequences/NN/predictions/XXXXXX.label, uint32 raw ids of Mid.yaml (issue 38 item 4)."""
+    ds = SMID(root, "test")
+    pred = np.arange(ds[0].num_points) % 14
+    path = ds.write_prediction(str(tmp_path / "out"), ds.frame_ids[0], pred)
+    assert path == ds.prediction_path(str(tmp_path / "out"), "seq03/000000")
+    assert path.endswith(os.path.join("out", "sequences", "03", "predictions", "000000.label"))
+    raw = np.fromfile(path, np.uint32)
+    np.testing.assert_array_equal(raw, SMID_TABLE.to_raw(pred))
+    np.testing.assert_array_equal(SMID_TABLE.to_class(raw), pred)        # reads back as labels
+    assert ds.finish_predictions(str(tmp_path / "out")) == []

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from sfpnet_jax.data import SemanticKITTI, SyntheticDataset, get_dataset, simulate_frame
+from sfpnet_jax.data import SemanticKITTI, SyntheticDataset, get_dataset, simulate_frame, write_synthetic
 from sfpnet_jax.data import synthetic as synth
 from sfpnet_jax.data.simulator import LIDARS, SYNTHETIC_CLASSES, SYNTHETIC_TABLE, simulate_scan
 from sfpnet_jax.data.simulator.patterns import hybrid_dirs
@@ -167,3 +167,16 @@ def test_label_table_roundtrip():
     assert t.class_names == SYNTHETIC_TABLE.class_names
     assert t.learning_map == SYNTHETIC_TABLE.learning_map
     assert t.learning_map[60] == SYNTHETIC_CLASSES.index("road")  # lane marking -> road
+
+
+def test_predictions_in_the_kitti_layout(tmp_path):
+    """Synthetic predictions: OUT/sequences/NN/predictions/XXXXXX.label, uint32 raw ids of the
+    set's own table (issue 38 item 4)."""
+    out = str(tmp_path / "synth")
+    write_synthetic(out, lidar="spinning", num_frames=2, seed=1)
+    ds = SyntheticDataset(out, split="val")
+    f = ds[0]
+    pred = np.where(f.labels == 255, 0, f.labels)
+    path = ds.write_prediction(str(tmp_path / "pred"), f.frame_id, pred)
+    assert path.endswith(os.path.join("pred", "sequences", "01", "predictions", "000000.label"))
+    np.testing.assert_array_equal(ds.label_table.to_class(np.fromfile(path, np.uint32)), pred)

@@ -484,6 +484,21 @@ class LidarDataset(Sequence):
             return BadFrame(i, self._item_path(item), str(e))
         return frame
 
+    # -- predictions: each reader writes them in its benchmark's layout (docs/datasets.md) ----
+    def prediction_path(self, out_root: str, frame_id: str) -> str:  # pragma: no cover - abstract
+        """Where :meth:`write_prediction` writes frame ``frame_id``'s predictions."""
+        raise NotImplementedError(f"{type(self).__name__} writes no predictions")
+
+    def write_prediction(self, out_root: str, frame_id: str, labels: np.ndarray) -> str:  # pragma: no cover
+        """Write frame ``frame_id``'s per-point class predictions (int, ``[0, num_classes)``)
+        under ``out_root`` in the dataset's layout; returns the file written."""
+        raise NotImplementedError(f"{type(self).__name__} writes no predictions")
+
+    def finish_predictions(self, out_root: str) -> list[str]:
+        """Write what a submission needs beside the per-frame files (e.g. nuScenes'
+        ``submission.json``), once after the last frame; returns the files written."""
+        return []
+
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self[i]

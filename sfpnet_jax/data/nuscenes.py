@@ -36,6 +36,12 @@ Labels: the 32 lidarseg categories are mapped BY NAME (``category.json``
 ``name`` -> its ``index``, the value stored in the ``.bin``) to the standard
 16 lidarseg-challenge classes; see :data:`NUSCENES_CATEGORY_TO_CLASS`.
 
+Predictions (:meth:`NuScenes.write_prediction`), the lidarseg challenge's layout:
+``OUT/lidarseg/<split>/<sample_data token>_lidarseg.bin``, uint8, one value per point of the
+scan in its order, the challenge class index 1..16 (:data:`NUSCENES_CLASSES` in order, 0 is
+ignore and never written), and ``OUT/<split>/submission.json`` with the challenge's ``meta``
+block (:meth:`NuScenes.finish_predictions`; lidar only).
+
 The parsed frame index (small) is cached under the user cache directory
 (``$SFPNET_JAX_CACHE_DIR`` or ``~/.cache/sfpnet_jax``) keyed by the tables'
 paths, sizes and mtimes, because loading ``sample_data.json`` of trainval
@@ -434,3 +440,48 @@ class NuScenes(LidarDataset):
                 )
             labels = self.label_table.to_class(raw, source=lab)
         return Frame(points=points, labels=labels, frame_id=f"{scene}/{sd_token}", path=scan)
+
+    # -- predictions (the lidarseg challenge's layout, module docstring) ------------------------
+    def prediction_path(self, out_root: str, frame_id: str) -> str:
+        """``out_root/lidarseg/<split>/<token>_lidarseg.bin`` for ``'<scene>/<token>'``."""
+        return lidarseg_prediction_path(out_root, self.split, frame_id)
+
+    def write_prediction(self, out_root: str, frame_id: str, labels: np.ndarray) -> str:
+        """Write class predictions (0..15) as the challenge's uint8 class index 1..16."""
+        return write_lidarseg_prediction(out_root, self.split, frame_id, labels)
+
+    def finish_predictions(self, out_root: str) -> list[str]:
+        """``out_root/<split>/submission.json`` (the challenge's meta block: lidar only)."""
+        return [write_submission_meta(out_root, self.split)]
+
+
+SUBMISSION_META = {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False,
+                            "use_map": False, "use_external": False}}
+
+
+def lidarseg_prediction_path(out_root: str, split: str, frame_id: str) -> str:
+    """``out_root/lidarseg/<split>/<token>_lidarseg.bin`` (frame id ``'<scene>/<token>'``)."""
+    token = frame_id.split("/")[-1]
+    return os.path.join(out_root, "lidarseg", split, f"{token}_lidarseg.bin")
+
+
+def write_lidarseg_prediction(out_root: str, split: str, frame_id: str, labels: np.ndarray) -> str:
+    """One frame's predictions, class indices ``[0, 16)``, written as the challenge's uint8
+    ``index + 1`` (1..16). Returns the path."""
+    labels = np.asarray(labels)
+    if labels.size and (labels.min() < 0 or labels.max() >= len(NUSCENES_CLASSES)):
+        raise DatasetError(f"{frame_id}: predictions outside [0, {len(NUSCENES_CLASSES)}) "
+                           f"(min {labels.min()}, max {labels.max()})")
+    path = lidarseg_prediction_path(out_root, split, frame_id)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    (labels.astype(np.uint8) + 1).tofile(path)
+    return path
+
+
+def write_submission_meta(out_root: str, split: str) -> str:
+    """``out_root/<split>/submission.json``: the challenge's meta block (lidar only)."""
+    path = os.path.join(out_root, split, "submission.json")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(SUBMISSION_META, f, indent=1)
+    return path

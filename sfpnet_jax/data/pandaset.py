@@ -17,9 +17,23 @@ Native layout (as downloaded, one folder per sequence)::
     └── ...
 
 Only sequences with ``annotations/semseg`` are used (about 76 of 103).
-``NN.pkl.gz`` and ``NN.pkl`` are accepted per file (a folder may mix them);
-where both exist the ``.pkl.gz`` is read. Whether a file is gzipped is read
-from its first bytes, not its name.
+``NN.npz``, ``NN.pkl.gz`` and ``NN.pkl`` are accepted per file (a folder may mix them);
+where several exist the ``.npz`` is read, then the ``.pkl.gz``. Whether a pickle is gzipped is
+read from its first bytes, not its name.
+
+Pickles run code. ``NN.pkl.gz`` / ``NN.pkl`` are Python pickles: unpickling one (pandas'
+``read_pickle``) can execute any code its author put in it, so a copy from a dataset hub is as
+trusted as a program from there. ``python -m experiments.convert_pandaset --data_root=ROOT``
+converts them once into ``NN.npz`` (one array per DataFrame column, read with
+``np.load(allow_pickle=False)``, which executes nothing); from then on this reader reads the
+``.npz`` and never unpickles the frame. ``allow_pickle=False`` makes a pickled frame an error.
+The PandaSet reader warns once when it indexes pickled frames.
+
+Predictions (:meth:`PandaSet.write_prediction`): ``OUT/<seq>/predictions/NN.npy``, uint8, one
+value per row of ``lidar/NN`` in its row order, as the devkit's ``annotations/semseg/NN`` has
+one ``class`` per lidar row: the PandaSet class id (``classes.json``; the canonical id of the
+predicted class) on the rows of the predicted sensor (``d == sensor``), 0 (no class) on the
+other sensor's rows. Written with ``np.save(allow_pickle=False)``.
 
 Frame. Points are the rows with ``d == 1`` (PandarGT). ``lidar/poses.json``
 holds the Pandar64's pose per frame (the devkit's ``lidar_points_to_ego``
@@ -70,8 +84,8 @@ ignore (255)              everything else: Towed Object, Other Vehicle - *, Emer
                           Rolling Containers, Other Static Object
 ========================  =========================================================
 
-pandas is an optional dependency (``pip install 'sfpnet-jax[pandas]'``),
-imported on first read. The files are Python pickles: only read trusted data.
+pandas is an optional dependency (``pip install 'sfpnet-jax[pandas]'``), imported on the
+first read of a pickle (the converted ``.npz`` layout needs no pandas).
 """
 
 from __future__ import annotations
@@ -80,8 +94,11 @@ import gzip
 import json
 import os
 import pickle
+import tempfile
+import warnings
+import zipfile
 import zlib
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -180,12 +197,24 @@ PANDASET_LAYOUT = """\
   │           └── classes.json    {"1": "Smoke", ..., "42": "Other Static Object"}
   ├── 002/
   └── ...
+  Each NN.pkl.gz / NN.pkl may instead be NN.npz (python -m experiments.convert_pandaset), read
+  in preference and without unpickling. The .pkl files are Python pickles: reading one runs any
+  code stored in it; read only copies you trust, or convert them once with
+  python -m experiments.convert_pandaset --data_root=ROOT
 """
+
+PICKLE_WARNING = ("PandaSet's .pkl.gz/.pkl frames are Python pickles: unpickling one runs any "
+                  "code stored in it. Read only copies you trust, or convert them once into a "
+                  "pickle-free layout that this reader then prefers: "
+                  "python -m experiments.convert_pandaset --data_root={root}")
 
 LIDAR_COLUMNS = ("x", "y", "z", "i", "t", "d")
 
-# Frame files, in order of preference where several exist for one frame.
-FRAME_SUFFIXES = (".pkl.gz", ".pkl")
+# Frame files, in order of preference where several exist for one frame: the converted,
+# pickle-free layout (experiments.convert_pandaset) first.
+CONVERTED_SUFFIX = ".npz"
+PICKLE_SUFFIXES = (".pkl.gz", ".pkl")
+FRAME_SUFFIXES = (CONVERTED_SUFFIX, *PICKLE_SUFFIXES)
 
 # The PandarGT's static extrinsic relative to the Pandar64, as published by the dataset
 # authors in the PandaSet devkit: docs/static_extrinsic_calibration.yaml, entry ``front_gt``
@@ -248,18 +277,24 @@ def pandar64_to_pandargt(points: np.ndarray) -> np.ndarray:
     return sensor_to_world(points, PANDARGT_FROM_PANDAR64)
 
 
-def find_frame_file(folder: str, stem: str) -> str | None:
-    """``folder/stem.pkl.gz`` if it exists, else ``folder/stem.pkl``, else None."""
-    for suffix in FRAME_SUFFIXES:
+def find_frame_file(folder: str, stem: str, suffixes: Sequence[str] = FRAME_SUFFIXES) -> str | None:
+    """``folder/stem.npz`` if it exists, else ``folder/stem.pkl.gz``, else ``folder/stem.pkl``,
+    else None (``suffixes``: the forms looked for, in that order)."""
+    for suffix in suffixes:
         path = os.path.join(folder, stem + suffix)
         if os.path.isfile(path):
             return path
     return None
 
 
+def is_pickle(path: str) -> bool:
+    """Whether ``path`` is one of the pickled forms (``.pkl.gz``, ``.pkl``)."""
+    return path.endswith(PICKLE_SUFFIXES)
+
+
 def frame_stems(folder: str) -> list[str]:
-    """The frame stems (``'00'``, ``'01'``, ...) of the ``NN.pkl.gz`` / ``NN.pkl`` files in
-    ``folder`` (NN all digits: the index into poses.json), in numeric order."""
+    """The frame stems (``'00'``, ``'01'``, ...) of the ``NN.npz`` / ``NN.pkl.gz`` / ``NN.pkl``
+    files in ``folder`` (NN all digits: the index into poses.json), in numeric order."""
     stems = set()
     for name in os.listdir(folder):
         for suffix in FRAME_SUFFIXES:
@@ -276,8 +311,11 @@ def _require_pandas():
         import pandas  # noqa: F401
     except ImportError as e:
         raise ImportError(
-            "Reading PandaSet needs pandas (its files are pickled DataFrames): "
-            "pip install 'sfpnet-jax[pandas]'"
+            "Reading PandaSet's .pkl.gz/.pkl frames needs pandas (they are pickled DataFrames): "
+            "pip install 'sfpnet-jax[pandas]'. They are Python pickles, which run any code stored "
+            "in them: read only copies you trust, or convert them once (where pandas is installed) "
+            "with python -m experiments.convert_pandaset --data_root=ROOT; the .npz files it "
+            "writes need no pandas"
         ) from e
     return pandas
 
@@ -306,6 +344,62 @@ def read_pickled_frame(path: str):
     if not isinstance(df, pd.DataFrame):
         raise DatasetError(f"{path}: expected a pickled pandas DataFrame, got {type(df).__name__}")
     return df
+
+
+def read_npz_frame(path: str) -> dict[str, np.ndarray]:
+    """The columns of a converted frame (``NN.npz``: one array per DataFrame column), read with
+    ``allow_pickle=False`` (nothing in the file is executed), with errors naming the file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            cols = {name: z[name] for name in z.files}
+    except FileNotFoundError as e:
+        raise DatasetError(f"{path}: file missing") from e
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise DatasetError(f"{path}: truncated or corrupt .npz frame: {type(e).__name__}: {e}") from e
+    if not isinstance(cols, dict) or not cols:
+        raise DatasetError(f"{path}: no columns in the .npz frame")
+    lengths = {name: a.shape[0] if a.ndim == 1 else None for name, a in cols.items()}
+    if None in lengths.values() or len(set(lengths.values())) != 1:
+        raise DatasetError(f"{path}: the .npz frame's columns must be 1-D arrays of one length; got "
+                           f"{ {n: cols[n].shape for n in cols} }")
+    return cols
+
+
+def read_columns(path: str) -> dict[str, np.ndarray]:
+    """The columns of one frame file, by name: an ``.npz`` without unpickling, a pickled
+    DataFrame through :func:`read_pickled_frame`."""
+    if path.endswith(CONVERTED_SUFFIX):
+        return read_npz_frame(path)
+    df = read_pickled_frame(path)
+    return {str(c): df[c].to_numpy() for c in df.columns}
+
+
+def write_npz_frame(path: str, columns: Mapping[str, np.ndarray]) -> None:
+    """Write a frame's columns as ``path`` (``NN.npz``, zlib-compressed) atomically: into a
+    temporary file of the same folder, then renamed over ``path``, so an interrupted write
+    never leaves a half-written frame that the reader would prefer to the pickle. Object
+    columns (which would need pickling) are a :class:`DatasetError` naming the column."""
+    arrays = {}
+    for name, a in columns.items():
+        a = np.ascontiguousarray(a)
+        if a.dtype == object:
+            raise DatasetError(f"{path}: column {name!r} holds Python objects; it has no pickle-free form")
+        arrays[str(name)] = a
+    folder = os.path.dirname(path) or "."
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
 
 
 def pandaset_label_table(classes: dict, source: str = "classes.json") -> LabelTable:
@@ -344,6 +438,11 @@ class PandaSet(LidarDataset):
     seconds since the frame's first point). ``frame``: ``'pandargt'`` (default
     for ``sensor=1``) or ``'pandar64'`` (default for ``sensor=0``: the frame of
     ``lidar/poses.json``); see the module docstring for what each frame is.
+
+    Frames are read from ``NN.npz`` where converted (``experiments.convert_pandaset``; no
+    unpickling), else from the pickles, which run any code stored in them: read only copies you
+    trust. ``allow_pickle=False`` refuses pickled frames (a :class:`DatasetError` naming the
+    first and the conversion command); with pickled frames indexed the reader warns once.
     """
 
     def __init__(
@@ -355,8 +454,10 @@ class PandaSet(LidarDataset):
         sensor: int = 1,
         on_bad_frame: str = "raise",
         frame: str | None = None,
+        allow_pickle: bool = True,
     ):
         super().__init__(split, on_bad_frame)
+        self.allow_pickle = bool(allow_pickle)
         if not root or not os.path.isdir(root):
             raise layout_error(f"PandaSet: data root {root!r} does not exist or is not a folder",
                                root or "", PANDASET_LAYOUT)
@@ -392,8 +493,18 @@ class PandaSet(LidarDataset):
                 self._items.append((seq, stem))
                 self.frame_ids.append(f"{seq}/{stem}")
         if not self._items:
-            raise layout_error(f"PandaSet: no lidar/NN.pkl.gz or lidar/NN.pkl frames for split {split!r} "
+            raise layout_error(f"PandaSet: no lidar/NN.pkl.gz or lidar/NN.pkl frames (nor converted lidar/NN.npz) "
+                               f"for split {split!r} "
                                f"(sequences {list(self.sequences)})", root, PANDASET_LAYOUT)
+        pickled = [f for item in self._items for f in self._item_files(item) if is_pickle(f)]
+        self.pickled_files = len(pickled)
+        if pickled and not self.allow_pickle:
+            raise DatasetError(f"{pickled[0]}: a pickled frame (and {len(pickled) - 1} more) with "
+                               f"allow_pickle=False; convert them once: python -m "
+                               f"experiments.convert_pandaset --data_root={root}")
+        if pickled:
+            warnings.warn(f"PandaSet({split}): {len(pickled)} frame file(s) are pickles, e.g. "
+                          f"{pickled[0]}. " + PICKLE_WARNING.format(root=root), stacklevel=2)
         self._finalize_index()
 
     # -- per-sequence metadata ------------------------------------------------
@@ -461,10 +572,10 @@ class PandaSet(LidarDataset):
         seq, stem = item
         lpath = self._item_path(item)
         spath = self._semseg_path(item)
-        df = read_pickled_frame(lpath)
-        missing = [c for c in ("x", "y", "z", "d", *self.feature_columns) if c not in df.columns]
+        df = read_columns(lpath)
+        missing = [c for c in ("x", "y", "z", "d", *self.feature_columns) if c not in df]
         if missing:
-            raise DatasetError(f"{lpath}: lidar DataFrame lacks column(s) {missing}; has {list(df.columns)}")
+            raise DatasetError(f"{lpath}: lidar frame lacks column(s) {missing}; has {list(df)}")
         poses = self._poses_of(seq)
         fi = int(stem)
         if fi >= len(poses):
@@ -473,21 +584,22 @@ class PandaSet(LidarDataset):
             )
         if spath is None:
             raise DatasetError(f"{self._semseg_missing(item)}: semseg file missing for {lpath}")
-        sem = read_pickled_frame(spath)
-        if "class" not in sem.columns:
-            raise DatasetError(f"{spath}: semseg DataFrame lacks column 'class'; has {list(sem.columns)}")
-        if len(sem) != len(df):
-            raise DatasetError(f"{spath}: {len(sem)} semseg rows but its lidar frame {lpath} has {len(df)} rows")
-        keep = df["d"].to_numpy() == self.sensor
+        sem = read_columns(spath)
+        if "class" not in sem:
+            raise DatasetError(f"{spath}: semseg frame lacks column 'class'; has {list(sem)}")
+        rows, sem_rows = len(df["x"]), len(sem["class"])
+        if sem_rows != rows:
+            raise DatasetError(f"{spath}: {sem_rows} semseg rows but its lidar frame {lpath} has {rows} rows")
+        keep = df["d"] == self.sensor
         n = int(keep.sum())
         if n == 0:
             raise DatasetError(f"{lpath}: empty frame: no points with d == {self.sensor} (PandarGT)")
-        xyz = world_to_sensor(df[["x", "y", "z"]].to_numpy()[keep], poses[fi])
+        xyz = world_to_sensor(np.stack([df["x"], df["y"], df["z"]], axis=1)[keep], poses[fi])
         if self.frame == "pandargt":
             xyz = pandar64_to_pandargt(xyz)
         cols = [xyz.astype(np.float32)]
         for c in self.feature_columns:
-            v = df[c].to_numpy()[keep].astype(np.float64)
+            v = df[c][keep].astype(np.float64)
             if c == "t":  # absolute UNIX seconds: keep the offset within the frame (float32-safe)
                 v = v - v.min()
             elif c == "i" and self.intensity_scale != 1.0:
@@ -495,6 +607,39 @@ class PandaSet(LidarDataset):
             v = v.astype(np.float32)
             cols.append(v[:, None])
         points = np.ascontiguousarray(np.concatenate(cols, axis=1), dtype=np.float32)
-        raw = sem["class"].to_numpy()[keep]
+        raw = sem["class"][keep]
         labels = self._table(seq).to_class(raw, source=spath)
         return Frame(points=points, labels=labels, frame_id=f"{seq}/{stem}", path=lpath)
+
+    # -- predictions ------------------------------------------------------------
+    def prediction_path(self, out_root: str, frame_id: str) -> str:
+        """``out_root/<seq>/predictions/NN.npy`` for a frame id ``'<seq>/NN'``."""
+        seq, stem = frame_id.split("/")
+        return os.path.join(out_root, seq, "predictions", stem + ".npy")
+
+    def write_prediction(self, out_root: str, frame_id: str, labels: np.ndarray) -> str:
+        """Write frame ``frame_id``'s class predictions (one per point of the predicted sensor)
+        as PandaSet class ids aligned with the rows of its ``lidar/NN`` (the module docstring's
+        layout): the lidar file's ``d`` column places them (read again, from the ``.npz`` where
+        converted)."""
+        seq, stem = frame_id.split("/")
+        lpath = self._lidar_files.get((seq, stem))
+        if lpath is None:
+            raise DatasetError(f"PandaSet: no frame {frame_id!r} in split {self.split!r}")
+        d = read_columns(lpath).get("d")
+        if d is None:
+            raise DatasetError(f"{lpath}: lidar frame lacks column 'd'")
+        keep = d == self.sensor
+        labels = np.asarray(labels)
+        if labels.shape != (int(keep.sum()),):
+            raise DatasetError(f"{frame_id}: {labels.shape[0] if labels.ndim else 0} predictions for the "
+                               f"{int(keep.sum())} points with d == {self.sensor} of {lpath}")
+        raw = self._table(seq).to_raw(labels)
+        if raw.size and int(raw.max()) > 255:
+            raise DatasetError(f"{frame_id}: PandaSet class id {int(raw.max())} does not fit uint8")
+        out = np.zeros(d.shape[0], np.uint8)
+        out[keep] = raw
+        path = self.prediction_path(out_root, frame_id)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        np.save(path, out, allow_pickle=False)
+        return path
