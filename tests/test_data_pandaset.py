@@ -426,3 +426,121 @@ def test_predict_command_on_pandaset(root, tmp_path, capsys):
     assert sorted(str(p.relative_to(out)) for p in out.rglob("*.npy")) == \
         sorted(os.path.join(f.split("/")[0], "predictions", f.split("/")[1] + ".npy") for f in ds.frame_ids)
     assert f"wrote predictions for {len(ds)} frames" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 38 item 2: a one-time conversion to a pickle-free layout that the reader then prefers
+
+
+def _no_unpickling(monkeypatch):
+    """pandas' read_pickle (and the pickle module's loaders) raise from here on."""
+    import pickle
+
+    def refuse(*a, **k):
+        raise AssertionError("unpickled a frame")
+
+    monkeypatch.setattr(pd, "read_pickle", refuse)
+    monkeypatch.setattr(pickle, "load", refuse)
+    monkeypatch.setattr(pickle, "loads", refuse)
+
+
+def _frames(ds):
+    return [(f.frame_id, f.points, f.labels) for f in (ds.read(i) for i in range(len(ds)))]
+
+
+def _same_frames(got, want):
+    assert [g[0] for g in got] == [w[0] for w in want]
+    for (_, gp, gl), (_, wp, wl) in zip(got, want):
+        assert gp.dtype == wp.dtype and gl.dtype == wl.dtype
+        np.testing.assert_array_equal(gp, wp)          # identical, not close
+        np.testing.assert_array_equal(gl, wl)
+
+
+def test_converted_layout_reads_identical_frames_without_unpickling(root, tmp_path, monkeypatch):
+    from experiments import convert_pandaset
+
+    r, _ = root
+    want = {split: _frames(PandaSet(r, split, feature_columns=("i", "t"))) for split in ("train", "val")}
+    out = str(tmp_path / "converted")
+    assert convert_pandaset.main([f"--data_root={r}", f"--out={out}", "--quiet"]) == 0
+    assert not [n for _, _, files in os.walk(out) for n in files if ".pkl" in n or n.endswith(".tmp")]
+    _no_unpickling(monkeypatch)
+    with __import__("warnings").catch_warnings():
+        __import__("warnings").simplefilter("error")       # no pickle warning: there is none
+        for split in ("train", "val"):
+            ds = PandaSet(out, split, feature_columns=("i", "t"), allow_pickle=False)
+            assert ds.pickled_files == 0
+            _same_frames(_frames(ds), want[split])
+    ds = PandaSet(out, "val")
+    f = ds[0]
+    path = ds.write_prediction(str(tmp_path / "pred"), f.frame_id, np.zeros(f.num_points, np.int64))
+    assert np.load(path, allow_pickle=False).shape[0] >= f.num_points
+
+
+def test_conversion_in_place_is_preferred_and_resumes(root, tmp_path, monkeypatch, capsys):
+    from experiments import convert_pandaset
+
+    r, _ = root
+    want = _frames(PandaSet(r, "all"))
+    assert convert_pandaset.main([f"--data_root={r}"]) == 0
+    assert "converted 22 pickled frame file(s)" in capsys.readouterr().out   # 6 seqs x 2 lidar + 5 x 2 semseg
+    assert convert_pandaset.main([f"--data_root={r}", "--quiet"]) == 0
+    assert "converted 0 pickled frame file(s)" in capsys.readouterr().out    # up to date: nothing rewritten
+    _no_unpickling(monkeypatch)
+    ds = PandaSet(r, "all")                     # the pickles are still there: the .npz is read
+    assert all(ds._item_path(it).endswith(".npz") for it in ds._items) and ds.pickled_files == 0
+    _same_frames(_frames(ds), want)
+
+
+def test_conversion_writes_atomically(root, monkeypatch):
+    r, _ = root
+    calls = []
+
+    def fail_midway(f, **arrays):
+        calls.append(1)
+        f.write(b"PK\x03\x04 half a zip")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", fail_midway)
+    from sfpnet_jax.data.pandaset import convert_to_npz
+
+    with pytest.raises(OSError, match="disk full"):
+        convert_to_npz(r)
+    assert calls == [1]
+    left = [n for _, _, files in os.walk(r) for n in files if n.endswith((".npz", ".tmp"))]
+    assert left == []                           # neither a half-written frame nor its temporary
+
+
+def test_pickles_are_warned_about_and_can_be_refused(root):
+    r, _ = root
+    with pytest.warns(UserWarning, match=r"Python pickles: unpickling one runs any code.*convert_pandaset"):
+        ds = PandaSet(r, "val")
+    assert ds.pickled_files == 2 * 2 * len(ds.sequences)
+    with pytest.raises(DatasetError, match=r"\.pkl\.gz: a pickled frame .* allow_pickle=False; convert them once: "
+                                           r"python -m experiments\.convert_pandaset --data_root="):
+        PandaSet(r, "val", allow_pickle=False)
+    assert "runs any" in PANDASET_LAYOUT and "convert_pandaset" in PANDASET_LAYOUT
+
+
+def test_bad_converted_frames_and_convert_errors(root, tmp_path):
+    import io
+
+    from experiments import convert_pandaset
+    from sfpnet_jax.cli import run
+    from sfpnet_jax.data.pandaset import convert_to_npz, write_npz_frame
+
+    r, _ = root
+    out = str(tmp_path / "c")
+    convert_to_npz(r, out)
+    ds = PandaSet(out, "val")
+    lid = ds._item_path(ds._items[0])
+    data = open(lid, "rb").read()
+    open(lid, "wb").write(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="truncated or corrupt .npz frame") as e:
+        ds[0]
+    assert lid in str(e.value)
+    with pytest.raises(DatasetError, match="holds Python objects"):
+        write_npz_frame(str(tmp_path / "x.npz"), {"x": np.array([object()])})
+    err = io.StringIO()
+    assert run(lambda: convert_pandaset.main([f"--data_root={tmp_path / 'none'}"]), stderr=err) == 2
+    assert err.getvalue().startswith("error: PandaSet: data root") and "Expected layout" in err.getvalue()

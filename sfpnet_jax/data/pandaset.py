@@ -98,7 +98,7 @@ import tempfile
 import warnings
 import zipfile
 import zlib
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -402,6 +402,60 @@ def write_npz_frame(path: str, columns: Mapping[str, np.ndarray]) -> None:
         raise
 
 
+def sequence_folders(root: str) -> list[str]:
+    """The sequence folders of a PandaSet root (those with a ``lidar/`` folder), sorted."""
+    return sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d, "lidar")))
+
+
+def convert_to_npz(root: str, out: str | None = None, *, overwrite: bool = False,
+                   progress: Callable[[str], None] | None = None) -> dict[str, int]:
+    """Convert every pickled frame of a PandaSet root (``lidar/NN`` and
+    ``annotations/semseg/NN``, ``.pkl.gz`` or ``.pkl``) into ``NN.npz`` (one array per
+    DataFrame column, :func:`write_npz_frame`: atomic), under ``out`` (default: beside the
+    pickles, in ``root``), so that :class:`PandaSet` reads them without unpickling. With an
+    ``out`` of its own the sequences' JSON files (``poses.json``, ``classes.json``) are copied
+    there too, so ``out`` is a root that holds no pickle. A frame whose ``.npz`` is newer than
+    its pickle is left alone unless ``overwrite``. This unpickles every frame once: run it on
+    copies you trust. Returns the counts ``converted``, ``up_to_date`` and ``copied``."""
+    import shutil
+
+    if not root or not os.path.isdir(root):
+        raise layout_error(f"PandaSet: data root {root!r} does not exist or is not a folder",
+                           root or "", PANDASET_LAYOUT)
+    out = root if out is None else out
+    if os.path.abspath(out) != os.path.abspath(root) and os.path.exists(out) and not os.path.isdir(out):
+        raise DatasetError(f"--out={out}: exists and is not a folder")
+    seqs = sequence_folders(root)
+    if not seqs:
+        raise layout_error("PandaSet: no sequence folder with lidar/ under the data root", root, PANDASET_LAYOUT)
+    counts = {"converted": 0, "up_to_date": 0, "copied": 0}
+    for seq in seqs:
+        for sub in ("lidar", os.path.join("annotations", "semseg")):
+            src_dir = os.path.join(root, seq, sub)
+            if not os.path.isdir(src_dir):
+                continue
+            dst_dir = os.path.join(out, seq, sub)
+            os.makedirs(dst_dir, exist_ok=True)
+            for stem in frame_stems(src_dir):
+                src = find_frame_file(src_dir, stem, PICKLE_SUFFIXES)
+                if src is None:
+                    continue                       # converted only (an .npz of its own)
+                dst = os.path.join(dst_dir, stem + CONVERTED_SUFFIX)
+                if not overwrite and os.path.exists(dst) and os.path.getmtime(dst) >= os.path.getmtime(src):
+                    counts["up_to_date"] += 1
+                    continue
+                write_npz_frame(dst, read_columns(src))
+                counts["converted"] += 1
+            if os.path.abspath(dst_dir) != os.path.abspath(src_dir):
+                for name in sorted(os.listdir(src_dir)):
+                    if name.endswith(".json"):
+                        shutil.copy2(os.path.join(src_dir, name), os.path.join(dst_dir, name))
+                        counts["copied"] += 1
+        if progress:
+            progress(f"{seq}: {counts['converted']} converted, {counts['up_to_date']} up to date so far")
+    return counts
+
+
 def pandaset_label_table(classes: dict, source: str = "classes.json") -> LabelTable:
     entries = []
     seen = set()
@@ -473,7 +527,7 @@ class PandaSet(LidarDataset):
         if frame not in PANDASET_FRAMES:
             raise UserInputError(f"PandaSet: unknown frame {frame!r}; choose from {list(PANDASET_FRAMES)}")
         self.frame = frame
-        seq_dirs = sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d, "lidar")))
+        seq_dirs = sequence_folders(root)
         with_semseg = [d for d in seq_dirs if os.path.isdir(os.path.join(root, d, "annotations", "semseg"))]
         self.sequences_without_semseg = tuple(d for d in seq_dirs if d not in with_semseg)
         if not with_semseg:
