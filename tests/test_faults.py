@@ -587,3 +587,24 @@ def test_predict_skips_or_names_the_nonfinite_frame(kitti_clean, kitti_workdir, 
         assert predict.main(argv + [f"--out={out}", "--config.dataset_kwargs.on_bad_frame=skip"]) == 0
         assert sorted(p.name for p in out.rglob("*.label")) == ["000000.label", "000002.label"]
         assert f"skipped 1 bad frame(s): {scan} (" in capsys.readouterr().out
+
+
+@pytest.mark.slow          # a whole (tiny) training run with validation, two worker processes
+def test_train_command_skips_nonfinite_frames_in_training_and_validation(kitti_clean, tmp_path, capsys):
+    """Before: the NaN coordinate stopped the run in a worker (VoxelizationError) although
+    on_bad_frame=skip, and a NaN feature alone would have reached the loss (NonFiniteLoss)."""
+    from experiments import train
+
+    root, train_scan = _poison(kitti_clean, tmp_path, "nan_xyz", seq="00", frame=1)
+    val_scan = root / "sequences" / "08" / "velodyne" / "000000.bin"
+    pts = np.fromfile(val_scan, np.float32).reshape(-1, 4)
+    pts[5, 3] = np.nan
+    pts.tofile(val_scan)
+    argv = ["--dataset=semantickitti", f"--data_root={root}", f"--workdir={tmp_path / 'w'}",
+            "--config.dataset_kwargs.on_bad_frame=skip", "--config.num_train_steps=2",
+            "--config.batch_size=2", "--config.model.m=8", "--config.model.layers=(8,12,16)",
+            "--config.model.unet_layers=(1,2,3)", "--config.model.block_reps=1", "--config.num_workers=2",
+            "--config.voxel_size=0.4", "--config.shape_warmup_batches=1", "--config.eval_every_epochs=100"]
+    assert train.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "skipped 2 bad frame(s)" in out and train_scan in out and str(val_scan) in out, out
