@@ -608,3 +608,22 @@ def test_train_command_skips_nonfinite_frames_in_training_and_validation(kitti_c
     assert train.main(argv) == 0
     out = capsys.readouterr().out
     assert "skipped 2 bad frame(s)" in out and train_scan in out and str(val_scan) in out, out
+
+
+@pytest.mark.slow          # a command in a fresh process (JAX import, compile from the cache)
+def test_a_worker_error_is_one_line_and_leaks_no_shared_memory(kitti_clean, kitti_workdir, tmp_path):
+    """A bad frame under on_bad_frame=raise stops predict in a worker process; the batches the
+    other worker had handed over were left in shared memory until exit (before: "resource_tracker:
+    There appear to be 48 leaked shared_memory objects" after the error line)."""
+    import os
+    import subprocess
+    import sys
+
+    root, scan = _poison(kitti_clean, tmp_path, "nan_xyz")
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(repo), JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-m", "experiments.predict", f"--workdir={kitti_workdir}",
+                        f"--data_root={root}", "--split=val", f"--out={tmp_path / 'o'}", "--config.num_workers=2",
+                        "--config.batch_size=1"], cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr == f"error: {scan}: frame seq08/000001: 1 point(s) have NaN/inf coordinates (first at row 3)\n"

@@ -23,10 +23,12 @@ naming the frame's file.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import signal
 import threading
 import time
+import traceback
 from typing import Any, Iterator, NamedTuple, Sequence
 
 import grain
@@ -328,10 +330,37 @@ def _iterate(ds) -> Iterator:
                     return
                 element = jax.tree_util.tree_map(_own_array, element)
             yield element
+    except Exception as e:
+        # A worker's error (e.g. a bad frame under on_bad_frame='raise'): the batches other
+        # workers had already handed over stay alive in shared memory as long as the frames of
+        # the exception's traceback (grain's, finished) hold them, i.e. until the command exits,
+        # when the resource tracker reported them as leaked (48 segments for a 3-frame predict).
+        # Close, drop those frames' references and collect them now, unlinking on this thread
+        # (grain would queue each unlink to a background thread that the exit may not wait for).
+        _close(it)
+        it = None
+        traceback.clear_frames(e.__traceback__)
+        _collect_now()
+        raise
     finally:
-        close = getattr(it, "close", None)
-        if close is not None:
-            close()
+        _close(it)
+
+
+def _collect_now() -> None:
+    """``gc.collect()`` with grain's asynchronous unlinking of shared memory off, so that the
+    segments of the arrays it frees are unlinked before it returns."""
+    pool = SharedMemoryArray._del_thread_pool
+    SharedMemoryArray._del_thread_pool = None
+    try:
+        gc.collect()
+    finally:
+        SharedMemoryArray._del_thread_pool = pool
+
+
+def _close(it) -> None:
+    close = getattr(it, "close", None)
+    if close is not None:
+        close()
 
 
 def policy_from_config(config) -> CapacityPolicy:
