@@ -23,6 +23,7 @@ import pathlib
 from absl import flags
 
 from experiments import common
+from sfpnet_jax.data import BadFrame, SkipLog
 from sfpnet_jax.errors import UserInputError
 
 FORMATS = ("jax", "onnx")
@@ -124,20 +125,27 @@ def main(argv=None) -> int:
     layout = ex.layout_of(model_cfg, int(config.tile))
     point_range = tuple(config.point_range) or None
     scanned, ratios, dataset = [], None, None
+    skips = SkipLog()                # a bad frame (on_bad_frame=skip) sizes no bucket
     if ratios_json is not None:
         ratios = host.BucketRatios.from_json(ratios_json, layout, where=f"--bucket_ratios={args.bucket_ratios}")
         scan_note = "no frames read (--capacities with --bucket_ratios)"
     else:
         split = args.scan_split or config.get("train_split", "train")
         dataset = common.make_dataset(config, split)
+        skips = SkipLog.of(dataset)
         n = len(dataset) if not args.scan_frames else min(len(dataset), args.scan_frames)
         if n == 0:
             raise UserInputError(f"split {split!r} has no frames to size the buckets from")
         for i in range(n):
-            frame = dataset[i]
+            frame = dataset.read(i) if hasattr(dataset, "read") else dataset[i]
+            if isinstance(frame, BadFrame):
+                skips.add_bad(frame)
+                continue
             scanned.append(host.prepare(frame.points, layout, voxel_size=float(config.voxel_size),
                                         point_range=point_range, where=frame.path or frame.frame_id))
-        scan_note = f"{n} frames of split {split!r}"
+        if not scanned:
+            raise UserInputError(f"split {split!r}: every scanned frame is bad ({skips.summary()})")
+        scan_note = f"{n} frames of split {split!r}" + (f", {len(skips)} skipped as bad" if skips else "")
     table = getattr(dataset, "label_table", None)
     label_maps = {}
     if table is not None:
@@ -152,6 +160,7 @@ def main(argv=None) -> int:
         ignore_label=info.ignore_label, label_maps=label_maps, source=str(source),
         dataset=config.dataset, scan_note=scan_note)
     print(f"wrote {len(meta['buckets'])} bucket(s) and meta.json under {args.out}")
+    print(skips.summary())
     return 0
 
 

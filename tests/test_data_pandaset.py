@@ -373,3 +373,174 @@ def test_pandas_1_0_5_frame_through_reader(tmp_path, lidar_name):
     np.testing.assert_allclose(f.points[:, 3], cols["i"][keep], rtol=1e-6)
     exp = PandaSet(str(r), "all").label_table("001").to_class(cls[keep])
     np.testing.assert_array_equal(f.labels, exp)
+
+
+def test_predictions_one_file_per_frame_aligned_with_the_lidar_rows(root, tmp_path):
+    """PandaSet predictions: OUT/<seq>/predictions/NN.npy, uint8 PandaSet class id per row of
+    lidar/NN (0 on the other sensor's rows), readable with allow_pickle=False (issue 38 item 4:
+    before, PandaSet had no write_prediction)."""
+    r, truth = root
+    ds = PandaSet(r, "val")
+    out = str(tmp_path / "pred")
+    for i, fid in enumerate(ds.frame_ids):
+        seq, k = fid.split("/")
+        _, d, cls = truth[(seq, int(k))]
+        f = ds[i]
+        pred = np.where(f.labels == 255, 0, f.labels)
+        path = ds.write_prediction(out, fid, pred)
+        assert path == os.path.join(out, seq, "predictions", f"{k}.npy")
+        got = np.load(path, allow_pickle=False)
+        assert got.dtype == np.uint8 and got.shape == (len(d),)     # one per lidar row, as semseg
+        assert (got[d == 0] == 0).all()
+        np.testing.assert_array_equal(ds.label_table(seq).to_class(got[d == 1]), pred)
+        ids = got[d == 1]
+        keep = f.labels != 255          # an ignored point is predicted as class 0 above
+        np.testing.assert_array_equal(ds.label_table(seq).to_class(cls[d == 1])[keep], f.labels[keep])
+        assert set(ids.tolist()) <= set(PANDASET_CLASS_IDS)
+    with pytest.raises(DatasetError, match="predictions for the"):
+        ds.write_prediction(out, ds.frame_ids[0], np.zeros(3, np.int64))
+
+
+def test_predict_command_on_pandaset(root, tmp_path, capsys):
+    """``python -m experiments.predict --dataset=pandaset ...`` writes one file per frame
+    (before: AttributeError: 'PandaSet' object has no attribute 'write_prediction')."""
+    from experiments import common, predict
+    from sfpnet_jax.train import config as config_lib
+    from sfpnet_jax.train.checkpoint import CheckpointManager
+    from sfpnet_jax.train.state import create_train_state
+
+    r, _ = root
+    c = common.load_config("pandaset")
+    c.data_root, c.voxel_size, c.batch_size, c.num_workers, c.shape_warmup_batches = r, 2.0, 2, 0, 1
+    c.model.m, c.model.layers, c.model.unet_layers, c.model.block_reps = 8, (8, 12, 16), (1, 2, 3), 1
+    c.model.drop_path_rate = 0.0
+    wd = tmp_path / "wd"
+    config_lib.save_config(wd, c)
+    optimizer, _ = config_lib.make_optimizer_for(c, 4)
+    with CheckpointManager(str(wd), async_save=False) as mgr:
+        mgr.save(0, create_train_state(common.model_config(c), optimizer, 0), meta={"step": 0}, force=True)
+    out = tmp_path / "pred"
+    assert predict.main([f"--workdir={wd}", "--dataset=pandaset", f"--data_root={r}", "--split=val",
+                         f"--out={out}"]) == 0
+    ds = PandaSet(r, "val")
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*.npy")) == \
+        sorted(os.path.join(f.split("/")[0], "predictions", f.split("/")[1] + ".npy") for f in ds.frame_ids)
+    assert f"wrote predictions for {len(ds)} frames" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 38 item 2: a one-time conversion to a pickle-free layout that the reader then prefers
+
+
+def _no_unpickling(monkeypatch):
+    """pandas' read_pickle (and the pickle module's loaders) raise from here on."""
+    import pickle
+
+    def refuse(*a, **k):
+        raise AssertionError("unpickled a frame")
+
+    monkeypatch.setattr(pd, "read_pickle", refuse)
+    monkeypatch.setattr(pickle, "load", refuse)
+    monkeypatch.setattr(pickle, "loads", refuse)
+
+
+def _frames(ds):
+    return [(f.frame_id, f.points, f.labels) for f in (ds.read(i) for i in range(len(ds)))]
+
+
+def _same_frames(got, want):
+    assert [g[0] for g in got] == [w[0] for w in want]
+    for (_, gp, gl), (_, wp, wl) in zip(got, want):
+        assert gp.dtype == wp.dtype and gl.dtype == wl.dtype
+        np.testing.assert_array_equal(gp, wp)          # identical, not close
+        np.testing.assert_array_equal(gl, wl)
+
+
+def test_converted_layout_reads_identical_frames_without_unpickling(root, tmp_path, monkeypatch):
+    from experiments import convert_pandaset
+
+    r, _ = root
+    want = {split: _frames(PandaSet(r, split, feature_columns=("i", "t"))) for split in ("train", "val")}
+    out = str(tmp_path / "converted")
+    assert convert_pandaset.main([f"--data_root={r}", f"--out={out}", "--quiet"]) == 0
+    assert not [n for _, _, files in os.walk(out) for n in files if ".pkl" in n or n.endswith(".tmp")]
+    _no_unpickling(monkeypatch)
+    with __import__("warnings").catch_warnings():
+        __import__("warnings").simplefilter("error")       # no pickle warning: there is none
+        for split in ("train", "val"):
+            ds = PandaSet(out, split, feature_columns=("i", "t"), allow_pickle=False)
+            assert ds.pickled_files == 0
+            _same_frames(_frames(ds), want[split])
+    ds = PandaSet(out, "val")
+    f = ds[0]
+    path = ds.write_prediction(str(tmp_path / "pred"), f.frame_id, np.zeros(f.num_points, np.int64))
+    assert np.load(path, allow_pickle=False).shape[0] >= f.num_points
+
+
+def test_conversion_in_place_is_preferred_and_resumes(root, tmp_path, monkeypatch, capsys):
+    from experiments import convert_pandaset
+
+    r, _ = root
+    want = _frames(PandaSet(r, "all"))
+    assert convert_pandaset.main([f"--data_root={r}"]) == 0
+    assert "converted 22 pickled frame file(s)" in capsys.readouterr().out   # 6 seqs x 2 lidar + 5 x 2 semseg
+    assert convert_pandaset.main([f"--data_root={r}", "--quiet"]) == 0
+    assert "converted 0 pickled frame file(s)" in capsys.readouterr().out    # up to date: nothing rewritten
+    _no_unpickling(monkeypatch)
+    ds = PandaSet(r, "all")                     # the pickles are still there: the .npz is read
+    assert all(ds._item_path(it).endswith(".npz") for it in ds._items) and ds.pickled_files == 0
+    _same_frames(_frames(ds), want)
+
+
+def test_conversion_writes_atomically(root, monkeypatch):
+    r, _ = root
+    calls = []
+
+    def fail_midway(f, **arrays):
+        calls.append(1)
+        f.write(b"PK\x03\x04 half a zip")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", fail_midway)
+    from sfpnet_jax.data.pandaset import convert_to_npz
+
+    with pytest.raises(OSError, match="disk full"):
+        convert_to_npz(r)
+    assert calls == [1]
+    left = [n for _, _, files in os.walk(r) for n in files if n.endswith((".npz", ".tmp"))]
+    assert left == []                           # neither a half-written frame nor its temporary
+
+
+def test_pickles_are_warned_about_and_can_be_refused(root):
+    r, _ = root
+    with pytest.warns(UserWarning, match=r"Python pickles: unpickling one runs any code.*convert_pandaset"):
+        ds = PandaSet(r, "val")
+    assert ds.pickled_files == 2 * 2 * len(ds.sequences)
+    with pytest.raises(DatasetError, match=r"\.pkl\.gz: a pickled frame .* allow_pickle=False; convert them once: "
+                                           r"python -m experiments\.convert_pandaset --data_root="):
+        PandaSet(r, "val", allow_pickle=False)
+    assert "runs any" in PANDASET_LAYOUT and "convert_pandaset" in PANDASET_LAYOUT
+
+
+def test_bad_converted_frames_and_convert_errors(root, tmp_path):
+    import io
+
+    from experiments import convert_pandaset
+    from sfpnet_jax.cli import run
+    from sfpnet_jax.data.pandaset import convert_to_npz, write_npz_frame
+
+    r, _ = root
+    out = str(tmp_path / "c")
+    convert_to_npz(r, out)
+    ds = PandaSet(out, "val")
+    lid = ds._item_path(ds._items[0])
+    data = open(lid, "rb").read()
+    open(lid, "wb").write(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="truncated or corrupt .npz frame") as e:
+        ds[0]
+    assert lid in str(e.value)
+    with pytest.raises(DatasetError, match="holds Python objects"):
+        write_npz_frame(str(tmp_path / "x.npz"), {"x": np.array([object()])})
+    err = io.StringIO()
+    assert run(lambda: convert_pandaset.main([f"--data_root={tmp_path / 'none'}"]), stderr=err) == 2
+    assert err.getvalue().startswith("error: PandaSet: data root") and "Expected layout" in err.getvalue()

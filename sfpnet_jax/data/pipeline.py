@@ -14,16 +14,21 @@ Bad frames: frames are read with the dataset's ``on_bad_frame`` policy
 (:meth:`~sfpnet_jax.data.base.LidarDataset.read`). Under ``'skip'`` a frame that does not read
 back travels through the workers as a :class:`~sfpnet_jax.data.base.BadFrame`; it is dropped
 from its batch (its slot stays empty padding: no other frame takes its place or its index) and
-the parent records it in the :class:`~sfpnet_jax.data.base.SkipLog` given as ``skips``.
+the parent records it in the :class:`~sfpnet_jax.data.base.SkipLog` given as ``skips``. A frame
+with a NaN/inf coordinate or feature is such a frame (``read`` checks it), and so, under
+``'skip'``, is one the voxelizer rejects; under ``'raise'`` both stop the run with the error
+naming the frame's file.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import signal
 import threading
 import time
+import traceback
 from typing import Any, Iterator, NamedTuple, Sequence
 
 import grain
@@ -38,7 +43,7 @@ from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.sparse.batch import (CapacityPolicy, FrameVoxels, SparseBatch, build_batch,
                                      stack_for_devices)
 from sfpnet_jax.sparse.tables import DEFAULT_TILE
-from sfpnet_jax.sparse.voxelize import Voxels, voxelize
+from sfpnet_jax.sparse.voxelize import VoxelizationError, Voxels, voxelize
 
 __all__ = ["Augment", "Voxelizer", "Packer", "FrameTransform", "PackedBatch", "policy_from_config",
            "packer", "steps_per_epoch", "train_batches", "eval_batches", "single_frame_batch"]
@@ -167,12 +172,18 @@ class PolicySource:
 
 class FrameTransform(grain.transforms.RandomMap):
     """(index, Frame) -> (index, FrameVoxels) with augmentation (grain random map: seeded per
-    element); a :class:`BadFrame` passes through unchanged."""
+    element); a :class:`BadFrame` passes through unchanged. With ``skip_bad`` (the dataset's
+    ``on_bad_frame='skip'``) a frame the voxelizer rejects (:class:`VoxelizationError`: e.g.
+    voxel coordinates past int32) becomes a :class:`BadFrame` too, instead of stopping the
+    worker process; the config's voxel fields are validated before, so such an error is the
+    frame's."""
 
-    def __init__(self, augment: Augment | None, voxelizer: Voxelizer, flip_type: int | None = None):
+    def __init__(self, augment: Augment | None, voxelizer: Voxelizer, flip_type: int | None = None,
+                 skip_bad: bool = False):
         self.augment = augment
         self.voxelizer = voxelizer
         self.flip_type = flip_type
+        self.skip_bad = bool(skip_bad)
 
     def random_map(self, element: tuple[int, Frame | BadFrame], rng: np.random.Generator
                    ) -> tuple[int, FrameVoxels | BadFrame]:
@@ -182,7 +193,17 @@ class FrameTransform(grain.transforms.RandomMap):
         points = frame.points
         if self.augment is not None:
             points = self.augment(points, rng, self.flip_type)
-        return index, self.voxelizer(frame, points, rng)
+        try:
+            return index, self.voxelizer(frame, points, rng)
+        except VoxelizationError as e:
+            if not self.skip_bad:
+                raise
+            return index, BadFrame(index, frame.path or frame.frame_id, str(e))
+
+
+def _skips_bad(dataset) -> bool:
+    """Whether ``dataset`` reads under ``on_bad_frame='skip'``."""
+    return getattr(dataset, "on_bad_frame", "raise") == "skip"
 
 
 class PackedBatch(NamedTuple):
@@ -309,10 +330,37 @@ def _iterate(ds) -> Iterator:
                     return
                 element = jax.tree_util.tree_map(_own_array, element)
             yield element
+    except Exception as e:
+        # A worker's error (e.g. a bad frame under on_bad_frame='raise'): the batches other
+        # workers had already handed over stay alive in shared memory as long as the frames of
+        # the exception's traceback (grain's, finished) hold them, i.e. until the command exits,
+        # when the resource tracker reported them as leaked (48 segments for a 3-frame predict).
+        # Close, drop those frames' references and collect them now, unlinking on this thread
+        # (grain would queue each unlink to a background thread that the exit may not wait for).
+        _close(it)
+        it = None
+        traceback.clear_frames(e.__traceback__)
+        _collect_now()
+        raise
     finally:
-        close = getattr(it, "close", None)
-        if close is not None:
-            close()
+        _close(it)
+
+
+def _collect_now() -> None:
+    """``gc.collect()`` with grain's asynchronous unlinking of shared memory off, so that the
+    segments of the arrays it frees are unlinked before it returns."""
+    pool = SharedMemoryArray._del_thread_pool
+    SharedMemoryArray._del_thread_pool = None
+    try:
+        gc.collect()
+    finally:
+        SharedMemoryArray._del_thread_pool = pool
+
+
+def _close(it) -> None:
+    close = getattr(it, "close", None)
+    if close is not None:
+        close()
 
 
 def policy_from_config(config) -> CapacityPolicy:
@@ -397,7 +445,7 @@ def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, st
     aug = Augment.from_config(config.augment)
     vox = Voxelizer(float(config.voxel_size), True, int(config.voxel_max), tuple(config.point_range))
     element = TrainElement(dataset, int(config.seed), spe, local, shard, num_shards,
-                           FrameTransform(aug, vox), pack)
+                           FrameTransform(aug, vox, skip_bad=_skips_bad(dataset)), pack)
     ds = grain.MapDataset.range(int(start_step), _ENDLESS).map(element)
     it = _prefetch(ds, config.num_workers if num_workers is None else num_workers, config,
                    read_ahead=max(2, int(config.prefetch)))
@@ -426,7 +474,8 @@ def eval_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, vot
         aug = dataclasses.replace(Augment.from_config(config.augment), flip=True)
         flip = vote % 4
     src = grain.MapDataset.source(PolicySource(dataset))[:n]
-    ds = src.random_map(FrameTransform(aug, vox, flip), seed=int(config.seed) + 7919 * vote)
+    ds = src.random_map(FrameTransform(aug, vox, flip, skip_bad=_skips_bad(dataset)),
+                        seed=int(config.seed) + 7919 * vote)
     ds = ds.batch(config.batch_size, drop_remainder=False, batch_fn=list).map(pack)
     it = _prefetch(ds, config.num_workers if num_workers is None else num_workers, config)
     for packed in _iterate(it):
