@@ -104,4 +104,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from sfpnet_jax.cli import run
+
+    sys.exit(run(main))
