@@ -2,6 +2,7 @@
 once per session (shared by pytest-xdist's workers)."""
 
 import fcntl
+import importlib
 import os
 import pathlib
 import shutil
@@ -56,6 +57,23 @@ def shared_dir(tmp_path_factory, name: str, build) -> pathlib.Path:
     return path
 
 
+# Set by .ci/run once it has installed the optional extras: from then on a test that would be
+# skipped for a missing extra fails instead, so CI cannot go green with the authors'-checkpoint
+# and ONNX tests never run.
+REQUIRE_EXTRAS = os.environ.get("SFPNET_REQUIRE_EXTRAS", "") == "1"
+
+
+def importorskip_extra(module: str, reason: str):
+    """``pytest.importorskip(module, reason=reason)`` for a module of an optional extra; under
+    ``SFPNET_REQUIRE_EXTRAS=1`` a module that does not import fails the test instead."""
+    if not REQUIRE_EXTRAS:
+        return pytest.importorskip(module, reason=reason)
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        pytest.fail(f"SFPNET_REQUIRE_EXTRAS=1 but {module} does not import ({e}): {reason}", pytrace=False)
+
+
 def reference_dir() -> pathlib.Path:
     """Folder of the authors' test vectors: $SFPNET_REFERENCE_DIR, else ../shared/reference."""
     env = os.environ.get("SFPNET_REFERENCE_DIR")
@@ -73,7 +91,7 @@ def official_small() -> pathlib.Path:
 @pytest.fixture(scope="session")
 def official_pth(official_small) -> pathlib.Path:
     """The authors' DataParallel ``.pth`` of the fixture; reading it needs the ``torch`` extra."""
-    pytest.importorskip("torch", reason="reading the authors' .pth needs torch (pip install -e '.[torch]')")
+    importorskip_extra("torch", reason="reading the authors' .pth needs torch (pip install -e '.[torch]')")
     return official_small / "state_dict_dataparallel.pth"
 
 

@@ -22,6 +22,7 @@ from sfpnet_jax.model.sfpnet import SFPNet, Switches
 from sfpnet_jax.sparse.batch import FrameVoxels, build_batch, stack_for_devices
 from sfpnet_jax.sparse.voxelize import voxelize
 from sfpnet_jax.train.state import init_variables
+from tests.conftest import importorskip_extra
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 CFG = SFPNetConfig(input_c=4, m=8, classes=5, layers=(8, 12, 16), block_reps=1,
@@ -290,8 +291,8 @@ def test_export_of_the_authors_checkpoint_gives_their_logits(official_small, tmp
 
 @pytest.mark.slow
 def test_onnx_export_matches_the_jax_program(exported, tmp_path):
-    pytest.importorskip("jax2onnx", reason="ONNX export needs the onnx extra")
-    pytest.importorskip("onnxruntime", reason="running ONNX needs the onnx extra")
+    importorskip_extra("jax2onnx", reason="ONNX export needs the onnx extra")
+    importorskip_extra("onnxruntime", reason="running ONNX needs the onnx extra")
     _, variables, _, seg = exported
     layout = ex.layout_of(CFG, TILE)
     scanned = [host.prepare(f, layout, voxel_size=VOXEL, point_range=RANGE) for f in SMALL_FRAMES]

@@ -23,7 +23,8 @@ def test_free_holes_in_the_heap_are_returned():
     blocks = [np.ones(16 * 1024, np.float32) for _ in range(4000)]
     del blocks[::2]
     before = _rss()
-    assert heap.release_free_heap() in (True, False)
+    # glibc's malloc_trim returns 1 when it gave memory back: there are 125 MiB of holes
+    assert heap.release_free_heap() is True
     released = before - _rss()
     assert released > 64 << 20, f"only {released / 2**20:.0f} MiB returned of 125 MiB of holes"
     assert sum(float(b[0]) for b in blocks) == 2000.0     # the live blocks are intact

@@ -113,14 +113,22 @@ def test_scan_loop_bodies_are_not_thread_split(case):
     bodies = set(re.findall(r"body=%([\w.\-]+)", text))
     assert bodies, "expected while loops in the scan lowering"
     comps = re.split(r"\n(?=\S)", text)
+    seen, annotated = set(), 0
     for comp in comps:
         name = re.match(r"%?([\w.\-]+)", comp.strip())
         if name and name.group(1) in bodies:
+            seen.add(name.group(1))
             for line in comp.split("\n"):
+                annotated += 'outer_dimension_partitions"' in line
                 # the scatter-add into the accumulator may be split (harmless, measured); the
                 # gathers and matmuls must not be
                 if re.search(r'outer_dimension_partitions":\["\d', line):
                     assert "scatter" in line.split("=")[0], line[:300]
+    # the greps above found what they look for (else a renamed computation or attribute in a
+    # new XLA would pass this test without checking anything): every loop body's computation,
+    # and the partition attribute on the bodies' fusions (XLA:CPU writes it, empty when unsplit)
+    assert seen == bodies, f"loop bodies {sorted(bodies - seen)} not found as computations in the HLO text"
+    assert annotated, "no fusion in the loop bodies carries outer_dimension_partitions: update the grep"
 
 
 def test_scan_loop_dots_do_not_contract_over_rows(case):
