@@ -24,8 +24,8 @@ run on two), which makes the whole stacked step cheaper than the variants' steps
 Writes ``W/ablation.json`` and ``W/ablation.png`` and prints the table in the paper's layout:
 variant, mIoU mean +- std over seeds, change against the optimal design (and the paper's).
 
-Defaults for ``--dataset=synthetic`` (``experiments/configs/ablate.py``; so that 12 entries finish on a shared 2-core CPU in
-~10 minutes): a small SFPNet (m=8, 3 U-Net levels of 8/12/16 channels, 1 block per level, 3
+Defaults for ``--dataset=synthetic`` (``experiments/configs/ablate.py``; so that 12 entries finish on a
+shared 2-core CPU in ~10 minutes): a small SFPNet (m=8, 3 U-Net levels of 8/12/16 channels, 1 block per level, 3
 focal levels) and ``num_train_steps=30``; any ``--config.*`` given overrides them, e.g. the
 synthetic config's own model: ``--config.model.m=16 --config.model.layers='(16,24,32,48,48)'
 --config.model.unet_layers='(1,2,3,4,5)'``. ``--config=experiments/configs/ablate.py:synthetic_long``

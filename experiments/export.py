@@ -25,7 +25,8 @@ FORMATS = ("jax", "onnx")
 def define_flags(fv: flags.FlagValues) -> None:
     common.define_model_source_flags(fv)
     flags.DEFINE_string("out", None, "output folder", required=True, flag_values=fv)
-    flags.DEFINE_list("format", ["jax"], "jax (jax.export programs), and onnx (ONNX models beside them, needs the onnx extra)",
+    flags.DEFINE_list("format", ["jax"],
+                      "jax (jax.export programs), and onnx (ONNX models beside them, needs the onnx extra)",
                       flag_values=fv)
     flags.DEFINE_list("capacities", [], "level-0 voxel capacities of the buckets (default: from "
                       "the scan)", flag_values=fv)

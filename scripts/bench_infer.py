@@ -171,7 +171,8 @@ def child(export_dir: str, frames_file: str, repeats: int, onnx: bool, full: boo
     run()
     res["exported_program"] = _timed(run, repeats)
     res["bucket"] = bucket.name
-    res["host_share_of_frame"] = res["host_prep"]["p50_s"] / (res["host_prep"]["p50_s"] + res["exported_program"]["p50_s"])
+    host_s, program_s = res["host_prep"]["p50_s"], res["exported_program"]["p50_s"]
+    res["host_share_of_frame"] = host_s / (host_s + program_s)
     for b in seg.buckets:                       # warm every bucket before the stream
         for f in frames:
             p, bb, ins = seg.prepare(f)

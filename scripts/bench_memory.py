@@ -14,12 +14,12 @@ aliased (donated state) and temporary bytes, the peak ``args + outputs - aliased
 temporary bytes per voxel, the temporaries' ratio to the ``scan`` lowering's at the same
 point, and the bytes of activations JAX's autodiff saves for the backward pass
 (``saved_residuals`` of the training forward, traced on shapes: it shows what remat changes
-whatever a backend's scheduler then makes of it). Per lowering and remat choice the peak is fitted linearly in the frames per step (from
-the measured batch sizes of the largest frame size: two or more batch sizes give the slope;
-one batch size alone gives a conservative fit in which everything but the train state scales
-with the batch) and the largest per-device batch that fits 80 GB (H100) and 141 GB (H200),
-state included, is **extrapolated** from that fit (the nominal capacities; a JAX process can use
-about 75 % of it by default, ``XLA_PYTHON_CLIENT_MEM_FRACTION`` raises that).
+whatever a backend's scheduler then makes of it). Per lowering and remat choice the peak is fitted
+linearly in the frames per step (from the measured batch sizes of the largest frame size: two or
+more batch sizes give the slope; one batch size alone gives a conservative fit in which
+everything but the train state scales with the batch) and the largest per-device batch that fits
+80 GB (H100) and 141 GB (H200), state included, is **extrapolated** from that fit (the nominal
+capacities; a JAX process can use about 75 % of it by default, ``XLA_PYTHON_CLIENT_MEM_FRACTION`` raises that).
 
 ``--run-cpu`` (alias ``--run``) also runs the step of each point: on CPU the process's peak RSS
 (VmHWM) after compilation (state and batch allocated, program compiled), over the first step
@@ -322,7 +322,8 @@ def print_tables(points: list[dict], fits: list[dict], official: list[dict]) -> 
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         for f in fits:
             print(f"| {f['size']} | {f['impl']} | {f['remat']} | {_gb(f['intercept_bytes'])} "
-                  f"| {f['bytes_per_voxel']:,.0f} | {f['voxels_per_frame']:,.0f} | {_gb(f['bytes_per_frame'])} | {_gb(f['peak_at_8_bytes'])} | {f['max_batch']['80GB']} "
+                  f"| {f['bytes_per_voxel']:,.0f} | {f['voxels_per_frame']:,.0f} | {_gb(f['bytes_per_frame'])} "
+                  f"| {_gb(f['peak_at_8_bytes'])} | {f['max_batch']['80GB']} "
                   f"| {f['max_batch']['141GB']} | {f['fit']} |")
     for o in official:
         if "skipped" in o:

@@ -330,8 +330,9 @@ def bench(argv=None) -> dict:
                          f" 2t run-to-run {row['spconv_2t_run_to_run']:.1e} (1t {row['spconv_1t_run_to_run']:.0e})")
             print(line, flush=True)
 
-    result = dict(frame=source, quick=bool(args.quick), points=int(points.shape[0]), voxels=n, backend=jax.default_backend(),
-                  impl=args.impl, tile=args.tile, precision="default", dense_gflops=round(dense, 1),
+    result = dict(frame=source, quick=bool(args.quick), points=int(points.shape[0]), voxels=n,
+                  backend=jax.default_backend(), impl=args.impl, tile=args.tile, precision="default",
+                  dense_gflops=round(dense, 1),
                   table_build_ms=round(build_ms, 1), host_build=hb, repeats=repeats, cases=rows,
                   env=dict(LD_PRELOAD=os.environ.get("LD_PRELOAD", ""),
                            XLA_FLAGS=os.environ.get("XLA_FLAGS", "")))

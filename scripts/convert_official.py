@@ -1,6 +1,7 @@
 """Convert the authors' SFPNet checkpoint into Flax variables (an orbax checkpoint).
 
-    python scripts/convert_official.py --checkpoint model_best.pth --out converted/ [--config meta.json] [--set classes=16 ...]
+    python scripts/convert_official.py --checkpoint model_best.pth --out converted/
+        [--config meta.json] [--set classes=16 ...]
 
 Reads a raw ``state_dict`` saved with ``torch.save`` (keys prefixed ``module.`` by DataParallel;
 needs the ``torch`` extra) or an ``.npz`` with the same names. The architecture (widths, levels,

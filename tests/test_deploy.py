@@ -136,7 +136,8 @@ def test_frame_over_the_largest_bucket_is_an_error_naming_it(exported):
     seg = exported[3]
     big = scene(20000, 9)
     big[:, :2] *= 1.6
-    with pytest.raises(host.BucketError, match=r"big\.bin: frame of 20000 points / \d+ voxels does not fit the largest exported bucket 'b1_\d+'"):
+    with pytest.raises(host.BucketError, match=r"big\.bin: frame of 20000 points / \d+ voxels does not fit "
+                                               r"the largest exported bucket 'b1_\d+'"):
         seg.segment(big, name="big.bin")
 
 
@@ -213,7 +214,8 @@ def test_segmenter_in_a_fresh_process_imports_no_flax(exported, tmp_path):
         f"labels = seg.segment(np.load({str(tmp_path / 'frame.npy')!r}))\n"
         f"np.save({str(tmp_path / 'labels.npy')!r}, labels)\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('flax', 'orbax', 'ml_collections', 'optax', 'grain')"
-        " or m.startswith(('sfpnet_jax.model', 'sfpnet_jax.train', 'sfpnet_jax.sparse.nn', 'sfpnet_jax.sparse.batch'))]\n"
+        " or m.startswith(('sfpnet_jax.model', 'sfpnet_jax.train', 'sfpnet_jax.sparse.nn',"
+        " 'sfpnet_jax.sparse.batch'))]\n"
         "print('IMPORTED', bad)\n")
     # as a deployed process starts: no compilation cache configured (the tests' own, which
     # conftest hands to subprocesses, would take precedence over the export folder's)

@@ -88,8 +88,8 @@ def test_batch_norm_values_statistics_and_gradients(data):
     r = 1 / np.sqrt(var + 1e-4)
     xhat = (xv - mu) * r
     dxhat = wv * np.asarray(scale, np.float64)
-    dx = r * (dxhat[:29] - dxhat.sum(0) / 29 - xhat * ((dxhat[:29] * xhat).sum(0)
-                                                       + (dxhat[29:] * (np.asarray(x, np.float64)[29:] - mu) * r).sum(0)) / 29)
+    pad = (dxhat[29:] * (np.asarray(x, np.float64)[29:] - mu) * r).sum(0)
+    dx = r * (dxhat[:29] - dxhat.sum(0) / 29 - xhat * ((dxhat[:29] * xhat).sum(0) + pad) / 29)
     _close(g[0][:29], dx, rtol=1e-4)
     _close(g[0][29:], r * dxhat[29:])
 

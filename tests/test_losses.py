@@ -116,7 +116,7 @@ def test_gradients_finite_and_zero_on_excluded_rows(gamma: float) -> None:
 def test_all_ignored_gives_zero_loss_and_grads() -> None:
     logits = jnp.asarray(np.random.default_rng(6).normal(size=(16, 5)), jnp.float32)
     labels = jnp.full((16,), IGNORE, jnp.int32)
-    fn = lambda x: softmax_focal_loss(x, labels, gamma=2.0, ignore_label=IGNORE)  # noqa: E731
+    fn = lambda x: softmax_focal_loss(x, labels, gamma=2.0, ignore_label=IGNORE)
     (loss, nv), grad = jax.value_and_grad(fn, has_aux=True)(logits)
     assert float(loss) == 0.0 and int(nv) == 0
     assert np.all(np.asarray(grad) == 0.0)

@@ -190,7 +190,8 @@ def test_vmap_over_stacked_params_and_switches(small_setup):
     model = SFPNet(SMALL)
     v2 = randomize_stats(init(SMALL, 5), seed=7)
     stacked = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), variables, v2)
-    sw = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), Switches.make(), Switches.make(focal_levels=2, global_pool=False))
+    sw = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), Switches.make(),
+                                Switches.make(focal_levels=2, global_pool=False))
     out = jax.jit(jax.vmap(lambda v, s: model.apply(v, batch, s)))(stacked, sw)
     np.testing.assert_allclose(out[0], apply(SMALL, variables, batch, Switches.make()), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(out[1], apply(SMALL, v2, batch, Switches.make(focal_levels=2, global_pool=False)),

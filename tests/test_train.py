@@ -157,7 +157,8 @@ print("RESULT" + json.dumps(out))
 """
 
 
-@pytest.mark.slow      # a 2-device subprocess compiling the step twice (~70 s on 2 cores); CI runs it with the slow tests
+# a 2-device subprocess compiling the step twice (~70 s on 2 cores); CI runs it with the slow tests
+@pytest.mark.slow
 @pytest.mark.parametrize("remat", ["none", "norm"])   # norm: the dataset configs' recomputation under shard_map
 def test_two_devices_equal_one_device(cache, remat):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
@@ -196,8 +197,8 @@ class NaNFeatures:
 def test_non_finite_loss_stops_with_step_and_keeps_state(cache, tmp_path, monkeypatch):
     cfg = tiny_config(cache)
     real = train_config.make_dataset
-    monkeypatch.setattr(train_config, "make_dataset",
-                        lambda config, split: NaNFeatures(real(config, split)) if split == "train" else real(config, split))
+    monkeypatch.setattr(train_config, "make_dataset", lambda config, split: (
+        NaNFeatures(real(config, split)) if split == "train" else real(config, split)))
     with pytest.raises(loop.NonFiniteLoss, match="at step 0"):
         loop.train_and_evaluate(cfg, tmp_path / "nan", quiet=True)
 

@@ -3,10 +3,11 @@
 Every function takes plain arrays and returns a :class:`matplotlib.figure.Figure` whose pixel
 size is exactly ``size = (width, height)`` (text scaled by ``dpi``), or with ``size=None`` the
 layout's :func:`default_size` scaled by ``dpi / 100`` (the same picture at a higher
-resolution); :func:`save_figure` writes it uncropped, so the PNG has that many pixels. Nothing here knows about datasets, checkpoints or the
-command line. The numbers drawn come from :mod:`sfpnet_jax.viz.analysis` (pure NumPy, re-exported
-here: kernel spread and radial profile, gate names, view extent, perspective projection); the
-model-side analysis is :mod:`sfpnet_jax.viz`, the CLI ``experiments/visualize.py``.
+resolution); :func:`save_figure` writes it uncropped, so the PNG has that many pixels. Nothing here
+knows about datasets, checkpoints or the command line. The numbers drawn come from
+:mod:`sfpnet_jax.viz.analysis` (pure NumPy, re-exported here: kernel spread and radial profile,
+gate names, view extent, perspective projection); the model-side analysis is :mod:`sfpnet_jax.viz`,
+the CLI ``experiments/visualize.py``.
 
 Figures:
 
