@@ -153,3 +153,27 @@ def test_vmapped_evaluation_equals_plain(setup):
     metrics = Evaluator(config, model_cfg, mesh, vmapped=True).evaluate(
         variables, val, switches=switches, max_frames=1)
     assert len(metrics) == len(ENTRIES) and all(0.0 <= m["miou"] <= 1.0 for m in metrics)
+
+
+def test_stacked_entries_draw_their_own_drop_masks(setup):
+    """Each entry of a stacked run draws its own drop-path masks (the step folds the entry's
+    index into the key), as independent runs would; entry 0 draws those of the model trained
+    alone. Two entries with equal weights, switches and batch differ only by their masks."""
+    config, info, _, mesh, batches, cache, _ = setup
+    model_cfg = common.model_config(config, info).replace(drop_path_rate=0.5)
+    same = [variants.Entry(variants.ABLATIONS[0], 0)] * 2
+    optimizer, _, vstep = cache.get(config, model_cfg, 10, mesh, info.ignore_label, vmapped=True)
+    _, _, pstep = cache.get(config, model_cfg, 10, mesh, info.ignore_label, vmapped=False)
+    init = jax.device_get(stacking.create_stacked_state(model_cfg, optimizer, [e.seed for e in same]))
+    rng = jax.random.PRNGKey(1)
+    _, vm = _run(vstep, init, batches[:1], rng, stacking.stacked_switches(same, model_cfg.focal_level), mesh)
+    state_0 = jax.tree_util.tree_map(jnp.asarray, stacking.index(init, 0))
+    _, pm = _run(pstep, state_0, batches[:1], rng, same[0].variant.switches(model_cfg.focal_level), mesh)
+    # With one key for all entries (before #38) the two entries were equal to the last bit. Their
+    # own masks move the loss by 3e-4 and the gradient norm by 5e-3 of themselves at this
+    # (initial) state; entry 0 and the model alone agree to rounding (loss: equal, gradient
+    # norm: 1.6e-5; the vmapped and plain programs reduce in another order).
+    for k, rtol in (("loss", 1e-5), ("grad_norm", 2e-4)):
+        v = np.asarray(vm[0][k], np.float64)
+        assert abs(v[0] - v[1]) > 3e-5 * abs(v[0]), (k, v)
+        np.testing.assert_allclose(v[0], float(pm[0][k]), rtol=rtol, err_msg=k)

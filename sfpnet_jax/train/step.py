@@ -20,7 +20,7 @@ from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.model.sfpnet import SFPNet
 from sfpnet_jax.sparse.ops import vary_like
 from sfpnet_jax.train.losses import focal_loss_terms
-from sfpnet_jax.train.parallel import AXIS, entry_spec
+from sfpnet_jax.train.parallel import AXIS, ENTRY_AXIS, entry_spec
 from sfpnet_jax.train.state import TrainState
 
 __all__ = ["LossAndGrads", "create_model", "make_loss_and_grads", "make_grad_step", "make_train_step"]
@@ -55,18 +55,22 @@ class LossAndGrads(NamedTuple):
 
 
 def make_loss_and_grads(model: SFPNet, loss_cfg: Any, ignore_label: int
-                        ) -> Callable[[TrainState, Any, jax.Array, Any], LossAndGrads]:
-    """``loss_and_grads(state, batch, rng, switches) -> LossAndGrads`` for one device's batch,
-    to be called inside ``shard_map`` over :data:`AXIS` (the loss and gradients are reduced
-    over it). ``loss_cfg`` has ``gamma`` (focal loss; 0 = cross-entropy) and ``class_weights``
-    (empty: none). The dropout/drop-path key is ``rng`` folded with the step and device index.
+                        ) -> Callable[..., LossAndGrads]:
+    """``loss_and_grads(state, batch, rng, switches, entry=0) -> LossAndGrads`` for one device's
+    batch, to be called inside ``shard_map`` over :data:`AXIS` (the loss and gradients are
+    reduced over it). ``loss_cfg`` has ``gamma`` (focal loss; 0 = cross-entropy) and
+    ``class_weights`` (empty: none). The dropout/drop-path key is ``rng`` folded with the entry
+    (a stacked run's variant x seed index; 0 for one model), the step and the device index: the
+    entries of a stacked run draw their own drop masks, as independent runs would, and entry 0
+    draws those of the same model trained alone.
     """
     class_weights = (jnp.asarray(loss_cfg.class_weights, jnp.float32)
                      if len(loss_cfg.class_weights) else None)
     gamma = float(loss_cfg.gamma)
 
-    def loss_and_grads(state: TrainState, batch, rng: jax.Array, switches) -> LossAndGrads:
-        rng = jax.random.fold_in(jax.random.fold_in(rng, state.step), jax.lax.axis_index(AXIS))
+    def loss_and_grads(state: TrainState, batch, rng: jax.Array, switches, entry=0) -> LossAndGrads:
+        rng = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(rng, entry), state.step),
+                                 jax.lax.axis_index(AXIS))
 
         def terms(params):
             logits, new_vars = model.apply({"params": params, "batch_stats": state.batch_stats}, batch,
@@ -121,13 +125,14 @@ def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, sche
     ``batch`` carries a leading device axis (sharded over the mesh); the state is replicated.
     With ``vmapped=True`` the state, switches and metrics carry a leading variant axis and all
     variants train side by side on the same batches (one compiled program); on a mesh with an
-    ``entries`` axis the variants are split over it (each device trains its share).
+    ``entries`` axis the variants are split over it (each device trains its share). Each entry
+    draws its own drop-path masks (the key folds in its index; see :func:`make_loss_and_grads`).
     Non-finite loss or gradients leave the state unchanged and report ``finite=0``.
     """
     loss_and_grads = make_loss_and_grads(model, loss_cfg, ignore_label)
 
-    def device_step(state: TrainState, batch, rng, switches):
-        out = loss_and_grads(state, batch, rng, switches)
+    def device_step(state: TrainState, batch, rng, switches, entry=0):
+        out = loss_and_grads(state, batch, rng, switches, entry)
         loss, grads, logits = out.loss, out.grads, out.logits
         grad_norm = optax.tree.norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
@@ -160,7 +165,12 @@ def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, sche
     def sharded(state, batch, rng, switches):
         batch = jax.tree_util.tree_map(lambda x: x[0], batch)   # this device's [1, ...] slice
         if vmapped:
-            return jax.vmap(device_step, in_axes=(0, None, None, 0))(state, batch, rng, switches)
+            # each entry's global index (its drop-path key): this device's share of the entries
+            # is the block at its position on the entries axis
+            local = state.step.shape[0]
+            first = jax.lax.axis_index(ENTRY_AXIS) * local if ENTRY_AXIS in mesh.axis_names else 0
+            entries = first + jnp.arange(local, dtype=jnp.int32)
+            return jax.vmap(device_step, in_axes=(0, None, None, 0, 0))(state, batch, rng, switches, entries)
         return device_step(state, batch, rng, switches)
 
     ent = entry_spec(mesh, vmapped)

@@ -7,7 +7,10 @@ of a stacked :class:`~sfpnet_jax.train.state.TrainState` and of stacked switches
 :class:`~sfpnet_jax.train.evaluator.Evaluator` (``vmapped=True``) evaluates them all at once.
 
 Entry ``(variant, seed s)`` of a run with ``config.seed`` initialises from
-``PRNGKey(config.seed + s)``: all variants of one seed start from the same parameters.
+``PRNGKey(config.seed + s)``: all variants of one seed start from the same parameters. Each
+entry draws its own drop-path masks (the training step folds the entry's index into the key), as
+separate runs would, rather than common random numbers; entry 0 draws those of the model trained
+alone from the same run seed.
 """
 
 from __future__ import annotations
