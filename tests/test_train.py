@@ -179,6 +179,42 @@ def test_two_devices_equal_one_device(cache, remat):
             f"leaf {i}: {np.abs(a - b).max()}"
 
 
+# Training learns: the loop's own step and evaluation on a small model and scene. Measured
+# (this recipe, 40 steps, 2-core CPU): mIoU on the 5 training frames 0.413, 0.382, 0.472,
+# 0.507, 0.453 for seeds 0-4 (mean 0.45, spread 0.38-0.51); OA 0.44-0.75. The threshold 0.25
+# is 0.13 below the lowest seed and ~7x the mIoU of always predicting the commonest class.
+LEARN_STEPS = 40
+LEARN_MIOU = 0.25
+
+
+def learn_config(cache: str):
+    """A recipe that fits in a few tens of steps: 0.8 m voxels (~2.5k per frame), widths
+    16/24/32, the default run's input scale, lr 1e-2 without warm-up, class-weighted
+    cross-entropy, no augmentation; evaluated on the training frames (what it fits)."""
+    return tiny_config(cache, **{
+        "voxel_size": 0.8, "model.m": 16, "model.layers": (16, 24, 32),
+        "model.input_scale": (0.1, 0.1, 0.5, 8.0), "optimizer.lr": 1e-2, "loss.gamma": 0.0,
+        "augment.rotate_z": False, "augment.flip": False, "augment.scale_min": 1.0,
+        "augment.scale_max": 1.0, "augment.translate_std": 0.0,
+        "num_train_steps": LEARN_STEPS, "shape_warmup_batches": LEARN_STEPS,   # one compile
+        "checkpoint_every_steps": 10**6, "log_every_steps": LEARN_STEPS,
+        "val_split": "train", "eval_max_frames": 0})
+
+
+def test_training_learns(cache, tmp_path):
+    """``train_and_evaluate`` reaches mIoU >= LEARN_MIOU within LEARN_STEPS steps, far above
+    the commonest-class predictor (each training test elsewhere only checks 0 <= mIoU <= 1)."""
+    cfg = learn_config(cache)
+    res = loop.train_and_evaluate(cfg, tmp_path / "learn", quiet=True, checkpoint=False)
+    assert res.steps == LEARN_STEPS and res.compiled_shapes == 1
+    ds = common.make_dataset(cfg, "train")
+    labels = np.concatenate([ds[i].labels for i in range(len(ds))])
+    counts = np.bincount(labels[labels != ds.info.ignore_label], minlength=ds.info.num_classes)
+    chance = counts.max() / counts.sum() / ds.info.num_classes    # IoU of the commonest class, others 0
+    assert res.val["miou"] >= LEARN_MIOU > 5 * chance, (res.val["miou"], chance)
+    assert res.final_loss[0] < 0.5 * np.log(ds.info.num_classes)   # from ~ln(12) at the start
+
+
 class NaNFeatures:
     """A dataset whose features turn NaN from a given frame on (coordinates stay valid)."""
 
