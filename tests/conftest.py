@@ -89,8 +89,12 @@ def official_small() -> pathlib.Path:
 
 
 @pytest.fixture(scope="session")
-def official_pth(official_small) -> pathlib.Path:
-    """The authors' DataParallel ``.pth`` of the fixture; reading it needs the ``torch`` extra."""
+def official_pth(request) -> pathlib.Path:
+    """The authors' DataParallel ``.pth`` of the fixture; reading it needs the ``torch`` extra.
+    Under ``SFPNET_REQUIRE_EXTRAS=1`` missing reference vectors fail these tests too."""
+    if REQUIRE_EXTRAS and not (reference_dir() / "official-small" / "meta.json").exists():
+        pytest.fail(f"SFPNET_REQUIRE_EXTRAS=1 but the reference vectors are not at {reference_dir()}", pytrace=False)
+    official_small = request.getfixturevalue("official_small")
     importorskip_extra("torch", reason="reading the authors' .pth needs torch (pip install -e '.[torch]')")
     return official_small / "state_dict_dataparallel.pth"
 
