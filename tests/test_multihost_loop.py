@@ -2,7 +2,8 @@
 collectives, one CPU device each): per-process input, agreed shapes, coordinated orbax
 checkpoints and a validation. One process is SIGKILLed after the first checkpoint, both are
 rerun, and the final parameters, the validation mIoU and the logged losses equal those of an
-uninterrupted one-process run on one device with the same global batch."""
+uninterrupted two-process run exactly, and those of an uninterrupted one-process run on one
+device with the same global batch to rounding."""
 
 import json
 import os
@@ -127,6 +128,10 @@ def test_two_processes_killed_and_rerun_equal_one_process(tmp_path):
     (rc, _, err), = _finish(_start(script, tmp_path, cache, tmp_path / "one", 1, "one"))
     assert rc == 0, err[-3000:]
 
+    # two processes uninterrupted: what the killed-and-rerun pair must equal exactly
+    for rc, _, err in _finish(_start(script, tmp_path, cache, tmp_path / "twofull", 2, "twofull")):
+        assert rc == 0, err[-3000:]
+
     # two processes; process 1 is SIGKILLed right after checkpoint 2 (of 4 steps)
     two = tmp_path / "two"
     procs = _start(script, tmp_path, cache, two, 2, "killed", die=(0, 2))
@@ -156,6 +161,15 @@ def test_two_processes_killed_and_rerun_equal_one_process(tmp_path):
 
     one = json.loads((tmp_path / "one0.json").read_text())
     rerun = json.loads((tmp_path / "rerun0.json").read_text())
+    full = json.loads((tmp_path / "twofull0.json").read_text())
+    # Exact resume: killed after step 2 and rerun, the two processes end where the uninterrupted
+    # pair ends, bit for bit (same programs, shapes, batches and summation order; no tolerance,
+    # so no knife edge can hide or fake a difference).
+    assert full["resumed_from"] is None and full["steps"] == 4 and full["miou"] == rerun["miou"]
+    a, b = np.load(tmp_path / "rerun0.json.npz"), np.load(tmp_path / "twofull0.json.npz")
+    assert a.files == b.files
+    for k in b.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert one["resumed_from"] is None and rerun["resumed_from"] == 2
     assert one["steps"] == rerun["steps"] == 4
     # Two devices sum in another order than one (and pad to other shapes), so the runs agree to
@@ -180,7 +194,10 @@ def test_two_processes_killed_and_rerun_equal_one_process(tmp_path):
 
     la = {r["step"]: r["train/loss"] for r in read_jsonl(two / "metrics.jsonl") if "train/loss" in r}
     lb = {r["step"]: r["train/loss"] for r in read_jsonl(tmp_path / "one" / "metrics.jsonl") if "train/loss" in r}
+    lf = {r["step"]: r["train/loss"] for r in read_jsonl(tmp_path / "twofull" / "metrics.jsonl")
+          if "train/loss" in r}
     assert sorted(la) == sorted(lb) == [1, 2, 3, 4]
+    assert la == lf                                      # exact resume: the logs too
     for s in lb:
         assert la[s] == pytest.approx(lb[s], rel=1e-4), s
     vals = [r for r in read_jsonl(two / "metrics.jsonl") if "val/miou" in r]
