@@ -33,7 +33,8 @@ NO_DATA_ROOT = "(none: no frames read)"
 def define_flags(fv: flags.FlagValues) -> None:
     common.define_model_source_flags(fv)
     flags.DEFINE_string("out", None, "output folder", required=True, flag_values=fv)
-    flags.DEFINE_list("format", ["jax"], "jax (jax.export programs), and onnx (ONNX models beside them, needs the onnx extra)",
+    flags.DEFINE_list("format", ["jax"],
+                      "jax (jax.export programs), and onnx (ONNX models beside them, needs the onnx extra)",
                       flag_values=fv)
     flags.DEFINE_list("capacities", [], "level-0 voxel capacities of the buckets (default: from "
                       "the scan)", flag_values=fv)

@@ -23,6 +23,7 @@ from sfpnet_jax.model.sfpnet import SFPNet, Switches
 from sfpnet_jax.sparse.batch import FrameVoxels, build_batch, stack_for_devices
 from sfpnet_jax.sparse.voxelize import voxelize
 from sfpnet_jax.train.state import init_variables
+from tests.conftest import importorskip_extra
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 CFG = SFPNetConfig(input_c=4, m=8, classes=5, layers=(8, 12, 16), block_reps=1,
@@ -142,7 +143,8 @@ def test_frame_over_the_largest_bucket_is_an_error_naming_it(exported):
     seg = exported[3]
     big = scene(20000, 9)
     big[:, :2] *= 1.6
-    with pytest.raises(host.BucketError, match=r"big\.bin: frame of 20000 points / \d+ voxels does not fit the largest exported bucket 'b1_\d+'"):
+    with pytest.raises(host.BucketError, match=r"big\.bin: frame of 20000 points / \d+ voxels does not fit "
+                                               r"the largest exported bucket 'b1_\d+'"):
         seg.segment(big, name="big.bin")
 
 
@@ -224,7 +226,8 @@ def test_segmenter_in_a_fresh_process_imports_no_flax(exported, tmp_path):
         f"Segmenter.load({str(out)!r}, compile_cache=True)\n"          # opt-in: the folder's
         "print('OPTED', jax.config.jax_compilation_cache_dir)\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('flax', 'orbax', 'ml_collections', 'optax', 'grain')"
-        " or m.startswith(('sfpnet_jax.model', 'sfpnet_jax.train', 'sfpnet_jax.sparse.nn', 'sfpnet_jax.sparse.batch'))]\n"
+        " or m.startswith(('sfpnet_jax.model', 'sfpnet_jax.train', 'sfpnet_jax.sparse.nn',"
+        " 'sfpnet_jax.sparse.batch'))]\n"
         "print('IMPORTED', bad)\n")
     # as a deployed process starts: no compilation cache configured (the tests' own, which
     # conftest hands to subprocesses, would take precedence over the export folder's)
@@ -314,8 +317,8 @@ def test_export_of_the_authors_checkpoint_gives_their_logits(official_small, tmp
 
 @pytest.mark.slow
 def test_onnx_export_matches_the_jax_program(exported, tmp_path):
-    pytest.importorskip("jax2onnx", reason="ONNX export needs the onnx extra")
-    pytest.importorskip("onnxruntime", reason="running ONNX needs the onnx extra")
+    importorskip_extra("jax2onnx", reason="ONNX export needs the onnx extra")
+    importorskip_extra("onnxruntime", reason="running ONNX needs the onnx extra")
     _, variables, _, seg = exported
     layout = ex.layout_of(CFG, TILE)
     scanned = [host.prepare(f, layout, voxel_size=VOXEL, point_range=RANGE) for f in SMALL_FRAMES]
