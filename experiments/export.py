@@ -11,8 +11,9 @@ The buckets are sized from a scan of ``--scan_frames`` frames of ``--scan_split`
 docs/deploy.md, "The bucket rule"); ``--capacities`` gives the level-0 voxel capacities
 instead of the scan's quantiles; with ``--bucket_ratios`` too (the other dimensions per level-0
 voxel, or an earlier export whose largest bucket's ratios are taken) no frame is read and no
-``--data_root`` is needed (e.g. the authors' checkpoint without their dataset). ``--format=jax,onnx`` also writes ``bucket_<i>.onnx`` (jax2onnx,
-the ``flat`` lowering). ``--tta`` other than 1 is rejected (see docs/deploy.md).
+``--data_root`` is needed (e.g. the authors' checkpoint without their dataset).
+``--format=jax,onnx`` also writes ``bucket_<i>.onnx`` (jax2onnx, the ``flat`` lowering).
+``--tta`` other than 1 is rejected (see docs/deploy.md).
 """
 
 from __future__ import annotations

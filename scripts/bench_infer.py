@@ -127,7 +127,8 @@ def parent(which: str, args, tmp: pathlib.Path) -> dict:
     # what experiments.export --precompile does: compile every bucket in a fresh runtime
     # process, filling DIR/xla_cache and writing DIR/aot (the saved executables)
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    code = "import sys; from sfpnet_jax.deploy import Segmenter; print(Segmenter.load(sys.argv[1], compile_cache=True).warmup(save=True))"
+    code = ("import sys; from sfpnet_jax.deploy import Segmenter; "
+            "print(Segmenter.load(sys.argv[1], compile_cache=True).warmup(save=True))")
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, env=env)
     if r.returncode:

@@ -677,7 +677,8 @@ def test_bucket_ratios_size_buckets_without_frames(exported):
         host.BucketRatios.from_json({"voxels": [1, 0.5], "tiles": [3], "points": 4}, layout, where="r.json")
     with pytest.raises(UserInputError, match=r"r\.json: expected .*\(KeyError: 'points'\)"):
         host.BucketRatios.from_json({"voxels": [1, 0.5, 0.2], "tiles": [3] * 5}, layout, where="r.json")
-    with pytest.raises(UserInputError, match=r"r\.json: an export of other kernels or tile \(tile 32, this model's is 256\)"):
+    with pytest.raises(UserInputError,
+                       match=r"r\.json: an export of other kernels or tile \(tile 32, this model's is 256\)"):
         host.BucketRatios.from_json(meta, ex.layout_of(CFG, 256), where="r.json")
 
 

@@ -225,7 +225,8 @@ class KittiLayoutDataset(LidarDataset):
         hint = ""
         for cand in ("dataset", "SemanticKITTI", "semantickitti", "data"):
             if os.path.isdir(os.path.join(root, cand, "sequences")):
-                hint = f"Hint: found {os.path.join(root, cand, 'sequences')}; pass {os.path.join(root, cand)} as the root."
+                hint = (f"Hint: found {os.path.join(root, cand, 'sequences')}; "
+                        f"pass {os.path.join(root, cand)} as the root.")
         raise layout_error(
             f"{self.dataset_name}: no 'sequences/' folder under the data root", root, self.layout, hint
         )

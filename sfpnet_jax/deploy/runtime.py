@@ -66,7 +66,8 @@ def _read_meta(root: pathlib.Path) -> dict:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ExportError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ExportError(f"{path}: not an SFPNet export (format {meta.get('format') if isinstance(meta, dict) else None!r}, "
+        found = meta.get("format") if isinstance(meta, dict) else None
+        raise ExportError(f"{path}: not an SFPNet export (format {found!r}, "
                           f"expected {FORMAT!r})")
     version = meta.get("format_version")
     if isinstance(version, bool) or version not in READS_VERSIONS:

@@ -182,8 +182,10 @@ def repad(batch: SparseBatch, like: SparseBatch, ignore_label: int = 255) -> Spa
         labels=None if batch.labels is None else _pad_to(batch.labels, new0, ignore),
         levels=tuple(levels), point_voxel=pv,
         xyz=None if batch.xyz is None else _pad_to(batch.xyz, new0, 0.0),
-        point_labels=None if batch.point_labels is None else _pad_to(batch.point_labels, like.point_labels.shape[0], ignore),
-        point_sample=None if batch.point_sample is None else _pad_to(batch.point_sample, like.point_sample.shape[0], batch.num_frames))
+        point_labels=(None if batch.point_labels is None
+                      else _pad_to(batch.point_labels, like.point_labels.shape[0], ignore)),
+        point_sample=(None if batch.point_sample is None
+                      else _pad_to(batch.point_sample, like.point_sample.shape[0], batch.num_frames)))
 
 
 def stack_for_devices(batches: Sequence[SparseBatch], ignore_label: int = 255) -> SparseBatch:

@@ -149,7 +149,8 @@ def _cull(scene: Scene, origin: np.ndarray, max_range: float, forward: np.ndarra
     return (
         keep(scene.box_center[:, :2], bh),
         keep(scene.cyl_xy, scene.cyl_r),
-        keep(scene.ell_center[:, :2], np.max(scene.ell_radii[:, :2], axis=1) if len(scene.ell_radii) else scene.ell_radii[:, 0]),
+        keep(scene.ell_center[:, :2],
+             np.max(scene.ell_radii[:, :2], axis=1) if len(scene.ell_radii) else scene.ell_radii[:, 0]),
     )
 
 

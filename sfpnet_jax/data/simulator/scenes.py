@@ -302,7 +302,8 @@ def industrial_scene(rng: np.random.Generator, extent: float = 90.0, ego_path: f
                 b.box_on_ground(cx, s * (y_in + W / 2), 0.0, H, L, W, 0.0, RAW["building"], 0, _refl(rng, "building"))
         # perimeter fence and wall
         fy = s * (y_in + rng.uniform(16.0, 24.0))
-        b.box_on_ground(0.0, fy, 0.0, rng.uniform(1.8, 2.5), 2 * extent, 0.06, 0.0, RAW["fence"], 0, _refl(rng, "fence"))
+        b.box_on_ground(0.0, fy, 0.0, rng.uniform(1.8, 2.5), 2 * extent, 0.06, 0.0, RAW["fence"], 0,
+                        _refl(rng, "fence"))
         if rng.random() < 0.5:
             b.box_on_ground(0.0, fy + s * rng.uniform(3, 6), 0.0, rng.uniform(2.5, 4.0), 2 * extent, 0.3, 0.0,
                             RAW["building"], 0, _refl(rng, "building"))
