@@ -109,7 +109,9 @@ def test_bad_runtime_choices_are_user_errors():
     from sfpnet_jax.model.config import CONV_IMPLS
     from sfpnet_jax.sparse.ops import IMPLS
 
-    assert CONV_IMPLS == IMPLS
+    from sfpnet_jax.deploy import export
+
+    assert CONV_IMPLS == IMPLS == export._IMPLS      # one list of lowering names
     with pytest.raises(UserInputError, match="remat"):
         SFPNetConfig(remat="all")
     with pytest.raises(UserInputError, match="conv_impl"):

@@ -63,7 +63,7 @@ def layout_of(cfg: SFPNetConfig, tile: int) -> Layout:
                   input_c=int(cfg.input_c))
 
 
-_IMPLS = ("flat", "scan", "chunked", "accelerator", "auto")
+_IMPLS = ops.IMPLS           # every lowering (grouped too), one list with the engine's
 
 
 @contextlib.contextmanager

@@ -122,18 +122,16 @@ def _recompute_after_grad(fn, variables=True, rngs=True):
     return flax_lift.pack(inner, (variables,), (variables,), (rngs,), name="remat")
 
 
-def remat_module(cls: type[nn.Module], enabled: bool, static_argnums: tuple[int, ...]):
+def remat_module(cls: type[nn.Module], enabled: bool):
     """``cls`` itself, or (``enabled``) its rematerialised version: in the backward pass the
     module's forward is recomputed from its inputs instead of keeping its activations (nothing
     inside is saved). Not ``nn.remat``: on XLA:CPU ``jax.checkpoint``'s recomputation is
     scheduled next to the forward pass and saves nothing, so the recomputation here starts only
     once the gradient arrives (:func:`sfpnet_jax.sparse.lean_grad.recompute_in_backward`).
     Parameter names are unchanged, so checkpoints and the authors' weights apply either way.
-    Python arguments (``train``, ``num_frames``; ``static_argnums``, counting ``self`` as 0)
-    stay static."""
+    Python (non-array) arguments (``train``, ``num_frames``) stay static."""
     if not enabled:
         return cls
-    del static_argnums  # non-array arguments are static in recompute_in_backward
     return nn_transforms.lift_transform(_recompute_after_grad, cls)
 
 
@@ -185,7 +183,7 @@ class ResidualStack(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, level: Level, train: bool) -> Array:
-        block = remat_module(ResidualBlock, self.cfg.remat == "block", static_argnums=(3,))
+        block = remat_module(ResidualBlock, self.cfg.remat == "block")
         for i in range(self.cfg.block_reps):
             x = block(self.features, self.cfg, name=f"block{i}")(x, level, train)
         return x
@@ -350,10 +348,10 @@ class UBlock(nn.Module):
         c = self.cfg
         planes = c.layers[self.level]
         lvl = batch.levels[self.level]
-        stack = remat_module(ResidualStack, c.remat == "level", static_argnums=(3,))
+        stack = remat_module(ResidualStack, c.remat == "level")
         x = stack(planes, c, name="blocks")(x, lvl, train)
         if c.has_sfp_block(self.level):
-            sfp = remat_module(SFPBlock, c.remat in ("block", "level"), static_argnums=(3, 5))
+            sfp = remat_module(SFPBlock, c.remat in ("block", "level"))
             x = sfp(planes, c.focal_kernels(self.level), c, c.drop_path(self.level),
                     name="focalblk")(x, lvl, batch.num_frames, switches, train)
         if self.level + 1 < c.num_levels:

@@ -44,7 +44,7 @@ from sfpnet_jax.errors import UserInputError
 from sfpnet_jax.sparse.tables import KernelSpec
 
 Impl = Literal["scan", "flat", "chunked", "grouped", "accelerator", "auto"]
-IMPLS: tuple[str, ...] = ("scan", "flat", "chunked", "grouped", "accelerator", "auto")
+IMPLS: tuple[str, ...] = ("scan", "flat", "chunked", "grouped", "accelerator", "auto")  # = config.CONV_IMPLS
 ENV_IMPL = "SFPNET_CONV_IMPL"
 # What "accelerator" (and "auto" off CPU) means: the chunked custom-VJP lowering.
 ACCELERATOR_IMPL = "chunked"
@@ -93,8 +93,6 @@ def resolve_impl(impl: Impl = "auto") -> str:
         impl = "scan" if jax.default_backend() == "cpu" else "accelerator"
     return ACCELERATOR_IMPL if impl == "accelerator" else impl
 
-
-_resolve = resolve_impl
 
 
 def _check_chunk_bytes(chunk_bytes: int | None) -> int:
@@ -669,6 +667,9 @@ def _chunked_backward(x, w, in_rows, out_rows, kernel, g, dx0, dw0, chunk_bytes,
             dwk = jnp.einsum("tnc,tnd->tcd", xg.reshape(m, tile, -1), gg.reshape(m, tile, -1),
                              preferred_element_type=dt)
             dw = dw.at[k].add(dwk.astype(dw.dtype))
+        # dx (what the layers below wait for) made after this chunk's dW: the scheduler cannot
+        # put a layer's dW off, holding its gathered rows while the layers below run.
+        dxg = dxg + zero_after(dw, dxg.dtype)
         dx = _scatter_add_any(dx, rows_in, dxg.astype(dx.dtype))
         return (dx, dw), None
 
