@@ -88,7 +88,7 @@ class SFPNetConfig:
     # if set, else "scan" on CPU and "accelerator" on GPU/TPU; or "scan", "flat", "chunked",
     # "grouped", "accelerator") and the bound on one chunk's temporaries of the chunked lowerings
     # (0 = auto: chosen from the devices the step is lowered for, sfpnet_jax.sparse.devices:
-    # 64 MiB on CPUs, 1/16 of the device memory on GPUs/TPUs; an explicit value overrides it).
+    # 64 MiB on CPUs, 1/32 of the device memory on GPUs/TPUs; an explicit value overrides it).
     conv_impl: str = "auto"
     conv_chunk_bytes: int = 0
     # Runtime: rematerialisation in the backward pass ("none"; "norm": every BatchNorm/LayerNorm/

@@ -31,7 +31,7 @@ KNOWN_DEVICE_MEMORY: dict[str, int] = {
 CPU_CHUNK_BYTES = 64 << 20
 # On an accelerator one conv chunk may use this fraction of the device's memory. Its
 # temporaries live only while that conv runs; measured with sfpnet_jax.aot (docs/accelerators.md).
-ACCELERATOR_CHUNK_FRACTION = 1 / 16
+ACCELERATOR_CHUNK_FRACTION = 1 / 32
 
 
 def canonical_platform(device) -> str:
