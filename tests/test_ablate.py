@@ -155,6 +155,7 @@ def test_vmapped_evaluation_equals_plain(setup):
     assert len(metrics) == len(ENTRIES) and all(0.0 <= m["miou"] <= 1.0 for m in metrics)
 
 
+@pytest.mark.slow          # a stacked (vmapped) step and a plain one compiled: ~110 s cold on 2 cores
 def test_stacked_entries_draw_their_own_drop_masks(setup):
     """Each entry of a stacked run draws its own drop-path masks (the step folds the entry's
     index into the key), as independent runs would; entry 0 draws those of the model trained
