@@ -158,6 +158,7 @@ _AOT_SCRIPT = textwrap.dedent("""\
     from sfpnet_jax.data import simulate_frame
     from sfpnet_jax.deploy import export as ex, host
     from sfpnet_jax.train import make_optimizer
+    from sfpnet_jax.train.config import optimizer_config
     from sfpnet_jax.train.state import init_variables
 
     target, platform, size = sys.argv[1], sys.argv[2], sys.argv[3]
@@ -172,7 +173,7 @@ _AOT_SCRIPT = textwrap.dedent("""\
     rng = np.random.default_rng(0)
     batch = input_pipeline.packer(config, model_cfg, 1, False, info.ignore_label)(
         [vox(f, f.points, rng) for f in frames])
-    optimizer, schedule = make_optimizer(common.optimizer_config(config, 100))
+    optimizer, schedule = make_optimizer(optimizer_config(config, 100))
     step = aot.train_step_report(target, model_cfg, optimizer, schedule, config.loss,
                                  info.ignore_label, batch)
     out = tempfile.mkdtemp()
