@@ -87,6 +87,17 @@ def _batch(config_name: str, size: str, frames: int, dtype: str):
     return paper_frame_batch(config_name, voxel, frames, dtype, lidar_spec(size))
 
 
+def _point(args, size: str, frames: int, dtype: str):
+    """One point's config, info, model config, voxelized frames, host batch and optimizer."""
+    from sfpnet_jax.train import make_optimizer
+
+    config, info, model_cfg, _, fv, host, _ = _batch(args.config, size, frames, dtype)
+    opt_cfg = config.optimizer.copy_and_resolve_references()
+    opt_cfg.total_steps, opt_cfg.clip_grad_norm = 1000, None
+    optimizer, schedule = make_optimizer(opt_cfg)
+    return config, info, model_cfg, fv, host, optimizer, schedule
+
+
 def step_points(args) -> list[dict]:
     """Every (target x point x remat x dtype x program) of the model, compiled in turn."""
     import jax
@@ -94,7 +105,6 @@ def step_points(args) -> list[dict]:
     from harness.frames import first_device
     from sfpnet_jax.aot import compile as aot
     from sfpnet_jax.aot.targets import TargetError, compile_only_devices
-    from sfpnet_jax.train import make_optimizer
 
     targets = []
     rows = []
@@ -107,10 +117,7 @@ def step_points(args) -> list[dict]:
             print(f"skip {t}: {e}", flush=True)
     for size, frames in args.points:
         for dtype in args.dtype:
-            config, info, model_cfg, _, fv, host, _ = _batch(args.config, size, frames, dtype)
-            opt_cfg = config.optimizer.copy_and_resolve_references()
-            opt_cfg.total_steps, opt_cfg.clip_grad_norm = 1000, None
-            optimizer, schedule = make_optimizer(opt_cfg)
+            config, info, model_cfg, fv, host, optimizer, schedule = _point(args, size, frames, dtype)
             for remat in args.remat:
                 cfg = model_cfg.replace(remat=remat, conv_impl=args.conv_impl, conv_chunk_bytes=args.chunk_bytes,
                                         matmul_precision=args.matmul_precision)
@@ -146,7 +153,6 @@ def device_points(args) -> list[dict]:
 
     from sfpnet_jax.aot import compile as aot
     from sfpnet_jax.aot.targets import TARGETS
-    from sfpnet_jax.train import make_optimizer
 
     kind = jax.devices()[0].device_kind
     predicted = json.loads(pathlib.Path(args.predicted).read_text())["rows"] if args.predicted else []
@@ -154,10 +160,7 @@ def device_points(args) -> list[dict]:
     rows = []
     for size, frames in args.points:
         for dtype in args.dtype:
-            config, info, model_cfg, _, fv, host, _ = _batch(args.config, size, frames, dtype)
-            opt_cfg = config.optimizer.copy_and_resolve_references()
-            opt_cfg.total_steps, opt_cfg.clip_grad_norm = 1000, None
-            optimizer, schedule = make_optimizer(opt_cfg)
+            config, info, model_cfg, fv, host, optimizer, schedule = _point(args, size, frames, dtype)
             for remat in args.remat:
                 cfg = model_cfg.replace(remat=remat, conv_impl=args.conv_impl, conv_chunk_bytes=args.chunk_bytes,
                                         matmul_precision=args.matmul_precision)
