@@ -17,7 +17,8 @@ The core is :func:`sparse_conv`, one gather -> matmul -> scatter per rulebook ti
 * ``"chunked"`` (default on GPU/TPU, alias ``"accelerator"``): a custom VJP whose residuals are
   only the conv's inputs; forward and backward run a ``lax.scan`` over chunks of tiles, each a
   flat gather -> batched matmul (per-tile weights ``w[kernel]`` of the chunk only) ->
-  scatter-add, with a chunk's temporaries bounded by ``chunk_bytes`` (default 64 MiB); the
+  scatter-add, with a chunk's temporaries bounded by ``chunk_bytes`` (default: from the device,
+  :mod:`sfpnet_jax.sparse.devices`; a conv that fits one chunk runs without a loop); the
   backward recomputes each chunk's gathers and produces dx and dW.
 * ``"grouped"``: ``"chunked"`` with the per-tile weight copies replaced by
   ``jax.lax.ragged_dot`` over the chunk's tiles sorted by kernel offset (each offset's weight
@@ -734,7 +735,7 @@ def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: in
 
     x: [N_in, C]; weight: [K, C, D]; returns [num_out, D]. ``impl`` picks the lowering (see the
     module docstring); ``chunk_bytes`` bounds one chunk's temporaries in the chunked/grouped
-    lowerings (default :data:`DEFAULT_CHUNK_BYTES`).
+    lowerings (None or 0: chosen from the default backend's device, :mod:`sfpnet_jax.sparse.devices`).
     """
     if x.ndim != 2 or weight.ndim != 3 or weight.shape[1] != x.shape[1]:
         raise ValueError(f"sparse_conv: x {x.shape} and weight {weight.shape} do not agree "
