@@ -401,6 +401,7 @@ def test_predictions_one_file_per_frame_aligned_with_the_lidar_rows(root, tmp_pa
         ds.write_prediction(out, ds.frame_ids[0], np.zeros(3, np.int64))
 
 
+@pytest.mark.slow          # a whole predict run; the reader's write_prediction test stays fast
 def test_predict_command_on_pandaset(root, tmp_path, capsys):
     """``python -m experiments.predict --dataset=pandaset ...`` writes one file per frame
     (before: AttributeError: 'PandaSet' object has no attribute 'write_prediction')."""

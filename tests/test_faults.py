@@ -569,6 +569,7 @@ def kitti_workdir(kitti_clean, tmp_path_factory) -> pathlib.Path:
     return wd
 
 
+@pytest.mark.slow          # four predict runs (~70 s on 2 loaded cores); the reader-level tests stay fast
 def test_predict_skips_or_names_the_nonfinite_frame(kitti_clean, kitti_workdir, tmp_path, capsys):
     """The issue's command: a val split of three frames, the second with a NaN coordinate, then
     with an inf feature (before: the first stopped with the voxelizer's error and wrote nothing,

@@ -163,7 +163,8 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
         assert len(pids) == 2
         p.kill()
         p.wait(timeout=60)
-        deadline = time.monotonic() + 30
+        # 90 s: on 2 cores busy with the rest of the suite, 30 s was once too short (passes alone in 9 s)
+        deadline = time.monotonic() + 90
         alive = pids
         while alive and time.monotonic() < deadline:
             time.sleep(0.2)
