@@ -98,6 +98,12 @@ def _point(args, size: str, frames: int, dtype: str):
     return config, info, model_cfg, fv, host, optimizer, schedule
 
 
+def _runtime(model_cfg, args, remat: str):
+    """``model_cfg`` with the command's runtime choices (remat, lowering, chunk bound, precision)."""
+    return model_cfg.replace(remat=remat, conv_impl=args.conv_impl, conv_chunk_bytes=args.chunk_bytes,
+                             matmul_precision=args.matmul_precision)
+
+
 def step_points(args) -> list[dict]:
     """Every (target x point x remat x dtype x program) of the model, compiled in turn."""
     import jax
@@ -119,8 +125,7 @@ def step_points(args) -> list[dict]:
         for dtype in args.dtype:
             config, info, model_cfg, fv, host, optimizer, schedule = _point(args, size, frames, dtype)
             for remat in args.remat:
-                cfg = model_cfg.replace(remat=remat, conv_impl=args.conv_impl, conv_chunk_bytes=args.chunk_bytes,
-                                        matmul_precision=args.matmul_precision)
+                cfg = _runtime(model_cfg, args, remat)
                 for t in targets:
                     common = {"config": args.config, "size": size, "frames_per_step": frames,
                               "voxels_per_frame": [int(len(v.coords)) for v in fv]}
@@ -162,8 +167,7 @@ def device_points(args) -> list[dict]:
         for dtype in args.dtype:
             config, info, model_cfg, fv, host, optimizer, schedule = _point(args, size, frames, dtype)
             for remat in args.remat:
-                cfg = model_cfg.replace(remat=remat, conv_impl=args.conv_impl, conv_chunk_bytes=args.chunk_bytes,
-                                        matmul_precision=args.matmul_precision)
+                cfg = _runtime(model_cfg, args, remat)
                 try:
                     row = aot.train_step_on_device(cfg, optimizer, schedule, config.loss, info.ignore_label,
                                                    host, steps=args.steps)

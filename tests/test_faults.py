@@ -133,14 +133,18 @@ def test_on_bad_frame_is_a_validated_config_field():
 @pytest.fixture(scope="module")
 def untrained_workdir(bad_root, tmp_path_factory) -> pathlib.Path:
     """A workdir holding an untrained checkpoint of the tiny model (no training needed)."""
+    root, _ = bad_root
+    config = tiny_config(str(root))
+    config.dataset_kwargs.on_bad_frame = "raise"
+    return _untrained_workdir(config, tmp_path_factory.mktemp("wd"))
+
+
+def _untrained_workdir(config, wd: pathlib.Path) -> pathlib.Path:
+    """``wd`` with ``config`` and an untrained step-0 checkpoint of its model."""
     from sfpnet_jax.train import config as config_lib
     from sfpnet_jax.train.checkpoint import CheckpointManager
     from sfpnet_jax.train.state import create_train_state
 
-    root, _ = bad_root
-    config = tiny_config(str(root))
-    config.dataset_kwargs.on_bad_frame = "raise"
-    wd = tmp_path_factory.mktemp("wd")
     config_lib.save_config(wd, config)
     optimizer, _ = config_lib.make_optimizer_for(config, 4)
     state = create_train_state(common.model_config(config), optimizer, 0)
@@ -554,19 +558,9 @@ def test_voxelizer_rejection_is_a_bad_frame_under_skip():
 @pytest.fixture(scope="module")
 def kitti_workdir(kitti_clean, tmp_path_factory) -> pathlib.Path:
     """A workdir holding an untrained checkpoint of the tiny model on SemanticKITTI."""
-    from sfpnet_jax.train import config as config_lib
-    from sfpnet_jax.train.checkpoint import CheckpointManager
-    from sfpnet_jax.train.state import create_train_state
-
     config = tiny_config(str(kitti_clean), name="semantickitti")
     config.dataset_kwargs.on_bad_frame = "raise"        # workers: the eval_batches test above
-    wd = tmp_path_factory.mktemp("kwd")
-    config_lib.save_config(wd, config)
-    optimizer, _ = config_lib.make_optimizer_for(config, 4)
-    state = create_train_state(common.model_config(config), optimizer, 0)
-    with CheckpointManager(str(wd), async_save=False) as mgr:
-        mgr.save(0, state, meta={"step": 0}, force=True)
-    return wd
+    return _untrained_workdir(config, tmp_path_factory.mktemp("kwd"))
 
 
 @pytest.mark.slow          # four predict runs (~70 s on 2 loaded cores); the reader-level tests stay fast
