@@ -137,8 +137,11 @@ def build_batch(
     tile: int = DEFAULT_TILE,
     ignore_label: int = 255,
     with_points: bool = False,
+    on_device: bool = False,
+    capacities=None,
 ) -> SparseBatch:
-    """Pack frames into one fixed-capacity :class:`SparseBatch` (NumPy leaves).
+    """Pack frames into one fixed-capacity :class:`SparseBatch` (NumPy leaves; device arrays
+    with ``on_device=True``).
 
     Args:
       frames: voxelized frames (coordinates are per frame; frames never become neighbours).
@@ -148,6 +151,13 @@ def build_batch(
       policy: capacity ladder.
       tile: rulebook tile size.
       with_points: also pack the per-point inverse index and labels (for per-point metrics).
+      on_device: build the levels and rulebooks with the jitted device builder
+        (:mod:`sfpnet_jax.sparse.device_tables`) instead of NumPy: the same arrays, computed
+        where the model runs.
+      capacities: with ``on_device``, fixed :class:`~sfpnet_jax.sparse.device_tables.TableCapacities`
+        (one compiled builder for every batch; a batch that does not fit raises
+        :class:`CapacityError`). Default: the policy's capacities for these frames, found by a
+        counting pass first, so the shapes equal the host builder's.
     """
     if not frames:
         raise ValueError("build_batch: no frames")
@@ -182,6 +192,21 @@ def build_batch(
         raise CapacityError(f"batch of {n0} voxels exceeds CapacityPolicy.max_voxels="
                             f"{policy.max_voxels} (frames: {names}); lower the voxel cap "
                             "(max_voxels in voxelization) or raise the policy limit")
+    if on_device:
+        from sfpnet_jax.sparse import device_tables
+
+        labels = np.concatenate(label_list) if len(label_list) == len(frames) else None
+        point_rows = point_labels = None
+        if with_points:
+            point_rows, point_labels = _point_rows(frames, [len(c) for c in coords_list])
+        return device_tables.build_batch_on_device(
+            coords, np.concatenate(feats_list), np.concatenate(xyz_list), labels, kernels,
+            num_frames=num_frames, policy=policy, tile=tile, ignore_label=ignore_label,
+            point_rows=point_rows, point_labels=point_labels, capacities=capacities,
+            where=", ".join(f.name for f in frames))
+    if capacities is not None:
+        raise ValueError("build_batch: capacities= is for on_device=True (the host builder "
+                         "sizes a batch by its policy)")
     # Frames are sorted by (frame, c0, c1, c2) for memory locality.
     order = np.lexsort((coords[:, 3], coords[:, 2], coords[:, 1], coords[:, 0]))
     rank = np.empty(n0, np.int64)
@@ -233,36 +258,53 @@ def build_batch(
 
     point_voxel = point_labels = point_sample = None
     if with_points:
-        offsets = np.cumsum([0] + [len(c) for c in coords_list])
-        pv, pl, ps = [], [], []
-        for b, f in enumerate(frames):
-            if f.inverse is None:
-                raise ValueError(f"{f.name}: with_points=True needs the voxelizer's inverse index")
-            inv = np.asarray(f.inverse, np.int64)
-            if (inv < 0).any():
-                # A point without a voxel would be scored as the padding row (class 0).
-                raise ValueError(f"{f.name}: {int((inv < 0).sum())} point(s) have no voxel; "
-                                 "per-point evaluation needs every point voxelized (no max_voxels crop)")
-            rows = rank[inv + offsets[b]]
-            pv.append(rows)
-            ps.append(np.full(inv.shape[0], b, np.int32))
-            if f.point_labels is not None:
-                lab = np.asarray(f.point_labels, np.int32)
-                if lab.shape != inv.shape:
-                    raise ValueError(f"{f.name}: {inv.shape[0]} points but {lab.shape} point labels")
-                pl.append(lab)
-        num_points = sum(len(p) for p in pv)
-        pcap = policy.points(num_points)
-        point_voxel = np.full(pcap, cap0, np.int32)
-        point_voxel[:num_points] = np.concatenate(pv)
-        point_sample = np.full(pcap, num_frames, np.int32)
-        point_sample[:num_points] = np.concatenate(ps)
-        if len(pl) == len(frames):
-            point_labels = np.full(pcap, ignore_label, np.int32)
-            point_labels[:num_points] = np.concatenate(pl)
+        rows, lab = _point_rows(frames, [len(c) for c in coords_list])
+        point_voxel, point_labels, point_sample = pad_points(
+            rows[0], rows[1], lab, policy.points(rows[0].shape[0]), cap0, num_frames, ignore_label)
+        point_voxel[point_voxel < cap0] = rank[point_voxel[point_voxel < cap0]]
     return SparseBatch(feats=feats_p, labels=labels_p, levels=tuple(levels), xyz=xyz_p,
                        point_voxel=point_voxel, point_labels=point_labels,
                        point_sample=point_sample, num_frames=num_frames)
+
+
+def _point_rows(frames: Sequence[FrameVoxels], voxels_per_frame: Sequence[int]):
+    """``((row, frame), labels)`` of every point: its voxel's row in the frames' concatenated
+    (unsorted) voxels, its frame slot, and its label (None unless every frame has them)."""
+    offsets = np.cumsum([0] + list(voxels_per_frame))
+    pv, pl, ps = [], [], []
+    for b, f in enumerate(frames):
+        if f.inverse is None:
+            raise ValueError(f"{f.name}: with_points=True needs the voxelizer's inverse index")
+        inv = np.asarray(f.inverse, np.int64)
+        if (inv < 0).any():
+            # A point without a voxel would be scored as the padding row (class 0).
+            raise ValueError(f"{f.name}: {int((inv < 0).sum())} point(s) have no voxel; "
+                             "per-point evaluation needs every point voxelized (no max_voxels crop)")
+        pv.append(inv + offsets[b])
+        ps.append(np.full(inv.shape[0], b, np.int32))
+        if f.point_labels is not None:
+            lab = np.asarray(f.point_labels, np.int32)
+            if lab.shape != inv.shape:
+                raise ValueError(f"{f.name}: {inv.shape[0]} points but {lab.shape} point labels")
+            pl.append(lab)
+    labels = np.concatenate(pl) if len(pl) == len(frames) else None
+    return (np.concatenate(pv), np.concatenate(ps)), labels
+
+
+def pad_points(rows: np.ndarray, frame: np.ndarray, labels: np.ndarray | None, capacity: int,
+               cap0: int, num_frames: int, ignore_label: int):
+    """Per-point arrays padded to ``capacity`` points: ``(point_voxel, point_labels,
+    point_sample)``; padding points map to row ``cap0`` and frame ``num_frames``."""
+    n = rows.shape[0]
+    point_voxel = np.full(capacity, cap0, np.int32)
+    point_voxel[:n] = rows
+    point_sample = np.full(capacity, num_frames, np.int32)
+    point_sample[:n] = frame
+    point_labels = None
+    if labels is not None:
+        point_labels = np.full(capacity, ignore_label, np.int32)
+        point_labels[:n] = labels
+    return point_voxel, point_labels, point_sample
 
 
 def check_kernels(batch: SparseBatch, kernels: Sequence[Iterable[KernelSpec]]) -> None:
