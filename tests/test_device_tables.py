@@ -111,29 +111,35 @@ def test_default_capacities_are_the_host_policys():
     _assert_same(host, device)
 
 
-SMALL = D.TableCapacities.uniform([[KernelSpec.cubic(3)], [KernelSpec.cubic(3)]], voxels=512, tiles=256, tile=TILE)
+SMALL = D.TableCapacities.uniform([[KernelSpec.cubic(3)], [KernelSpec.cubic(3)]], voxels=1024, tiles=256, tile=TILE)
 
 
 def test_vmap_builds_each_batch_as_alone():
+    """Two batches built under one ``vmap``: each equals its own host build (re-padded)."""
     rng = np.random.default_rng(3)
-    per = []
+    coords, valid, hosts = [], [], []
     for b in range(2):
         f = _frame(rng, 200 + 150 * b, 6, f"f{b}")
-        coords = np.zeros((SMALL.voxels[0], 4), np.int32)
-        coords[:len(f.coords), 1:] = f.coords
-        valid = np.arange(SMALL.voxels[0]) < len(f.coords)
-        per.append((coords, valid))
-    stacked = [np.stack(x) for x in zip(*per)]
-    levels, order, report = jax.jit(jax.vmap(lambda c, v: D.build_levels(c, v, SMALL)))(*stacked)
+        c = np.zeros((SMALL.voxels[0], 4), np.int32)
+        c[:len(f.coords), 1:] = f.coords
+        coords.append(c)
+        valid.append(np.arange(SMALL.voxels[0]) < len(f.coords))
+        hosts.append(B.build_batch([f], SMALL.kernels, tile=TILE))
+    levels, order, report = jax.jit(jax.vmap(lambda c, v: D.build_levels(c, v, SMALL)))(
+        np.stack(coords), np.stack(valid))
     D.check_report(report, SMALL)
-    for b, (coords, valid) in enumerate(per):
-        one = jax.jit(lambda c, v: D.build_levels(c, v, SMALL)[:2])(coords, valid)
-        _assert_same(one, jax.tree_util.tree_map(lambda x, b=b: x[b], (levels, order)))
-        host = B.build_batch([B.FrameVoxels(coords[valid, 1:], np.zeros((int(valid.sum()), 3), np.float32))],
-                             SMALL.kernels, tile=TILE)
-        for lv, hv in zip(one[0], host.levels):
-            n = int(np.asarray(hv.valid).sum())
-            np.testing.assert_array_equal(np.asarray(lv.coords)[:n], np.asarray(hv.coords)[:n])
+    for b, host in enumerate(hosts):
+        like = host.replace(levels=tuple(
+            lv.replace(coords=np.zeros((cap, 4), np.int32), valid=np.zeros(cap, bool),
+                       rulebooks={s: rb.replace(in_rows=np.zeros((t, TILE), np.int32))
+                                  for (s, t), rb in zip(tiles, lv.rulebooks.values())},
+                       down=None if lv.down is None else lv.down.replace(
+                           in_rows=np.zeros((SMALL.down_tiles[li], TILE), np.int32)))
+            for li, (lv, cap, tiles) in enumerate(zip(host.levels, SMALL.voxels, SMALL.subm_tiles))))
+        _assert_same(repad(host, like).levels, jax.tree_util.tree_map(lambda x, b=b: x[b], levels))
+        # level 0 comes back sorted: ``order`` gathers the input rows into it
+        n = int(np.asarray(host.valid).sum())
+        np.testing.assert_array_equal(coords[b][np.asarray(order[b])[:n]], np.asarray(host.levels[0].coords)[:n])
 
 
 def test_overflow_is_a_capacity_error_naming_what_overflowed():

@@ -28,7 +28,7 @@ from sfpnet_jax.aot.hlo import count_launches
 from sfpnet_jax.aot.targets import Target, compile_only_devices, get_target
 
 __all__ = ["compile_report", "train_step_report", "eval_forward_report", "export_reports",
-           "target_mesh", "largest_batch", "train_step_on_device"]
+           "target_mesh", "largest_batch", "train_step_on_device", "table_builder_report"]
 
 
 def target_mesh(target: str | Target) -> Mesh:
@@ -134,6 +134,24 @@ def eval_forward_report(target: str, model_cfg, batch) -> dict:
     out.update(program="eval_forward", conv_impl=cfg.conv_impl, conv_chunk_bytes=cfg.conv_chunk_bytes,
                compute_dtype=cfg.compute_dtype, matmul_precision=cfg.resolved_matmul_precision,
                rows=int(np.asarray(batch.levels[0].valid).size))
+    return out
+
+
+def table_builder_report(target: str, capacities, num_frames: int = 1) -> dict:
+    """The device table builder (:func:`sfpnet_jax.sparse.device_tables.build_levels`: every
+    level's voxels, rulebooks and stride-2 maps from padded level-0 voxels) compiled for
+    ``target`` at fixed ``capacities``."""
+    from sfpnet_jax.sparse import device_tables
+
+    devices = compile_only_devices(target)
+    sharding = jax.sharding.SingleDeviceSharding(devices[0])
+    cap0 = capacities.voxels[0]
+    args = (jax.ShapeDtypeStruct((cap0, 4), jnp.int32, sharding=sharding),
+            jax.ShapeDtypeStruct((cap0,), jnp.bool_, sharding=sharding))
+    fn = jax.jit(lambda c, v: device_tables.build_levels(c, v, capacities, num_frames))
+    out = compile_report(fn, args, target)
+    out.update(program="table_builder", rows=cap0,
+               tiles=sum(t for lv in capacities.subm_tiles for _, t in lv) + sum(capacities.down_tiles))
     return out
 
 

@@ -273,17 +273,23 @@ def _neighbor_table(coords, valid, enc: _Encoding, cover: KernelSpec):
 # Compaction into tiles
 
 
-def _compact(mask, in_rows, out_rows, num_tiles: int, tile: int, cap_in: int, cap_out: int):
+def _ranks(mask):
+    """Per kernel index (row of ``mask`` [K, N]): its pair count [K] and each pair's rank
+    among them [K, N] (ascending ``j``)."""
+    return mask.sum(axis=1, dtype=jnp.int32), jnp.cumsum(mask, axis=1, dtype=jnp.int32) - 1
+
+
+def _compact(mask, in_rows, out_rows, num_tiles: int, tile: int, cap_in: int, cap_out: int, ranks=None):
     """Pairs ``(in_rows[k, j], out_rows[k, j])`` where ``mask[k, j]``, grouped by kernel index
     ``k`` in ascending ``j``, each group padded to whole tiles: the host's ``_tile_pairs`` /
     ``_tile_groups`` followed by ``fit_rulebook`` (sentinels ``cap + position``, padding tiles
-    of kernel 0). Returns the rulebook and the number of tiles the pairs need."""
+    of kernel 0). ``ranks``: :func:`_ranks` of ``mask`` when already known. Returns the
+    rulebook and the number of tiles the pairs need."""
     kvol, n = mask.shape
-    counts = mask.sum(axis=1, dtype=jnp.int32)                   # [K]
+    counts, rank = _ranks(mask) if ranks is None else ranks
     tiles_k = (counts + (tile - 1)) // tile
     tile_end = jnp.cumsum(tiles_k)                               # [K]
     start = (tile_end - tiles_k) * tile
-    rank = jnp.cumsum(mask, axis=1, dtype=jnp.int32) - 1         # [K, N]
     slots = num_tiles * tile
     dest = jnp.where(mask, start[:, None] + rank, slots)          # out of range: dropped
     dest = jnp.where(dest < slots, dest, slots).reshape(-1)
@@ -313,16 +319,18 @@ def _subm_rulebooks(coords, valid, enc, specs_tiles, tile: int, count_only: bool
     for group in by_dil.values():
         cover = covering_spec(group)
         table = _neighbor_table(coords, valid, enc, cover)
+        cover_mask = (table >= 0).at[cover.center].set(False)
+        # a smaller window's rows are rows of the cover's table: the same pairs, so the same
+        # counts and ranks (one cumsum per dilation, not one per kernel)
+        counts, rank = _ranks(cover_mask)
         pos_in_cover = {tuple(o): i for i, o in enumerate(cover.offsets().tolist())}
         for s in group:
             idx = np.array([pos_in_cover[tuple(o)] for o in s.offsets().tolist()])
-            sub = table[idx]                                      # [K_s, N]
-            mask = (sub >= 0).at[s.center].set(False)
             if count_only:
-                counts = mask.sum(axis=1, dtype=jnp.int32)
-                needed[s] = ((counts + (tile - 1)) // tile).sum()
+                needed[s] = ((counts[idx] + (tile - 1)) // tile).sum()
                 continue
-            rbs[s], needed[s] = _compact(mask, sub, rows[None, :], dict(specs_tiles)[s], tile, n, n)
+            rbs[s], needed[s] = _compact(cover_mask[idx], table[idx], rows[None, :], dict(specs_tiles)[s], tile,
+                                         n, n, ranks=(counts[idx], rank[idx]))
     return rbs, jnp.stack([needed[s] for s in specs]) if specs else jnp.zeros((0,), jnp.int32)
 
 
