@@ -5,7 +5,7 @@ without the model code; ``--precompile`` (default) adds this machine's compiled 
     python -m experiments.export --workdir=W | --checkpoint=DIR | --official=FILE.pth
            [--dataset=NAME --data_root=DIR] --out=DIR [--format=jax[,onnx]] [--capacities=N1,N2]
            [--scan_split=train --scan_frames=64] [--platforms=cpu,cuda]
-           [--bucket_ratios=FILE.json|EXPORT_DIR|'{"voxels": [...], ...}']
+           [--bucket_ratios=FILE.json|EXPORT_DIR|'{"voxels": [...], ...}'] [--tables=host|device]
 
 The buckets are sized from a scan of ``--scan_frames`` frames of ``--scan_split`` (see
 docs/deploy.md, "The bucket rule"); ``--capacities`` gives the level-0 voxel capacities
@@ -56,6 +56,10 @@ def define_flags(fv: flags.FlagValues) -> None:
                         "meta.json (its largest bucket's ratios)", flag_values=fv)
     flags.DEFINE_string("conv_impl", None, "conv lowering for every platform (default: scan on "
                         "CPU, flat on CUDA)", flag_values=fv)
+    flags.DEFINE_enum("tables", "host", ["host", "device"], "where the neighbour tables are built: "
+                      "host (the runtime builds them in NumPy and passes them in) or device (inside "
+                      "each program, from padded voxels: the runtime only voxelizes; for GPUs, "
+                      "docs/deploy.md)", flag_values=fv)
 
 
 def _capacities(values) -> list[int]:
@@ -84,6 +88,9 @@ def check_flags(args) -> list[int]:
         if p not in ("cpu", "cuda", "rocm", "tpu"):
             raise UserInputError(f"--platforms: unknown platform {p!r} (cpu, cuda, rocm, tpu)")
     caps = _capacities(args.capacities)
+    if args.tables == "device" and "onnx" in args.format:
+        raise UserInputError("--tables=device exports jax programs only: the ONNX models take host "
+                             "tables (--tables=host)")
     if args.bucket_ratios and not caps:
         raise UserInputError("--bucket_ratios needs --capacities (the level-0 capacities they scale)")
     return caps
@@ -158,7 +165,7 @@ def main(argv=None) -> int:
         args.out, model_cfg, variables, scanned=scanned, voxel_size=float(config.voxel_size),
         point_range=point_range, class_names=info.class_names, tile=int(config.tile),
         capacities=capacities or None, platforms=args.platforms, impl=args.conv_impl,
-        formats=tuple(args.format), precompile=args.precompile, ratios=ratios,
+        formats=tuple(args.format), precompile=args.precompile, ratios=ratios, tables=args.tables,
         ignore_label=info.ignore_label, label_maps=label_maps, source=str(source),
         dataset=config.dataset, scan_note=scan_note)
     print(f"wrote {len(meta['buckets'])} bucket(s) and meta.json under {args.out}")

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sfpnet_jax.deploy.host import (Bucket, BucketRatios, Layout, Prepared, buckets_from_ratios,
+from sfpnet_jax.deploy.host import (TABLES, Bucket, BucketRatios, Layout, Prepared, buckets_from_ratios,
                                     default_capacities, input_names, make_buckets)
 from sfpnet_jax.deploy.runtime import (AOT_DIR, FORMAT, FORMAT_VERSION, META_FILE, WEIGHTS_FILE,
                                        ExportError, file_sha256)
@@ -128,20 +128,49 @@ def weights_of(variables: Mapping[str, Any]) -> tuple[list[str], list[np.ndarray
     return names, [np.asarray(x) for _, x in leaves], treedef
 
 
-def _apply_fn(cfg: SFPNetConfig, layout: Layout, bucket: Bucket):
-    """``(variables, *inputs) -> (voxel logits, point labels)``: eval-mode inference."""
+def _apply_fn(cfg: SFPNetConfig, layout: Layout, bucket: Bucket, tables: str = "host"):
+    """``(variables, *inputs) -> (voxel logits, point labels[, needs])``: eval-mode inference
+    (``tables="device"``: the tables are built inside, :func:`_device_batch`)."""
     model = SFPNet(cfg)
     switches = Switches.full(cfg.focal_level)
 
-    def infer(variables, *inputs):
-        batch = batch_from_inputs(layout, bucket, inputs)
+    def outputs(variables, batch):
         logits = model.apply(variables, batch, switches, train=False)
         probs = jax.nn.softmax(logits.astype(jnp.float32), -1)
         # as the evaluator: padding points index the row past the end (probability 0)
         point_probs = jnp.take(probs, batch.point_voxel, axis=0, mode="fill", fill_value=0.0)
         return logits, jnp.argmax(point_probs, -1).astype(jnp.int32)
 
+    if tables == "device":
+        def infer_device(variables, *inputs):
+            batch, needs, order = _device_batch(layout, bucket, inputs)
+            logits, labels = outputs(variables, batch)
+            # back to the input (voxelizer's) row order, which the host's inverse indexes
+            logits = jnp.zeros_like(logits).at[order].set(logits, unique_indices=True)
+            return logits, labels, needs
+
+        return infer_device
+
+    def infer(variables, *inputs):
+        return outputs(variables, batch_from_inputs(layout, bucket, inputs))
+
     return infer
+
+
+def _device_batch(layout: Layout, bucket: Bucket, inputs: Sequence):
+    """The :class:`SparseBatch` of a device-tables program's inputs (``coords, num_voxels,
+    feats, xyz, point_voxel``: :func:`host.pack_voxels`), its tables built at ``bucket``'s
+    capacities: ``(batch, needs, order)``."""
+    from sfpnet_jax.sparse import device_tables
+
+    coords, num_voxels, feats, xyz, point_voxel = inputs
+    caps = device_tables.capacities_for(layout.kernels, bucket.voxels, bucket.tiles, layout.tile)
+    cap0 = bucket.voxels[0]
+    valid = jnp.arange(cap0, dtype=jnp.int32) < num_voxels
+    coords = jnp.concatenate([jnp.zeros((cap0, 1), jnp.int32), coords], axis=1)
+    batch, report, order = device_tables.assemble_batch(coords, valid, feats, xyz, None, point_voxel,
+                                                        None, None, capacities=caps, num_frames=1)
+    return batch, device_tables.report_vector(report), order
 
 
 def inference_fn(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket
@@ -155,11 +184,11 @@ def inference_fn(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout
     return lambda *inputs: apply(variables, *inputs)
 
 
-def weighted_inference_fn(cfg: SFPNetConfig, treedef: Any, layout: Layout, bucket: Bucket
-                          ) -> Callable[..., tuple[jax.Array, jax.Array]]:
+def weighted_inference_fn(cfg: SFPNetConfig, treedef: Any, layout: Layout, bucket: Bucket,
+                          tables: str = "host") -> Callable[..., tuple[jax.Array, ...]]:
     """Eval-mode inference with the weights as leading arguments (the exported form):
     ``(*weights, *inputs)``, ``weights`` the leaves of :func:`weights_of` (``treedef``)."""
-    apply = _apply_fn(cfg, layout, bucket)
+    apply = _apply_fn(cfg, layout, bucket, tables)
     n = treedef.num_leaves
 
     def infer(*args):
@@ -168,9 +197,14 @@ def weighted_inference_fn(cfg: SFPNetConfig, treedef: Any, layout: Layout, bucke
     return infer
 
 
-def input_specs(layout: Layout, bucket: Bucket) -> list[jax.ShapeDtypeStruct]:
+def input_specs(layout: Layout, bucket: Bucket, tables: str = "host") -> list[jax.ShapeDtypeStruct]:
     """Shapes and dtypes of ``bucket``'s positional inputs."""
     i32, f32 = jnp.int32, jnp.float32
+    if tables == "device":
+        cap0 = bucket.voxels[0]
+        return [jax.ShapeDtypeStruct((cap0, 3), i32), jax.ShapeDtypeStruct((), i32),
+                jax.ShapeDtypeStruct((cap0, layout.input_c), f32), jax.ShapeDtypeStruct((cap0, 3), f32),
+                jax.ShapeDtypeStruct((bucket.points,), i32)]
     specs = [jax.ShapeDtypeStruct((bucket.voxels[0], layout.input_c), f32),
              jax.ShapeDtypeStruct((bucket.voxels[0], 3), f32),
              jax.ShapeDtypeStruct((layout.num_levels,), i32)]
@@ -185,9 +219,10 @@ DEFAULT_IMPL = {"cpu": "scan", "cuda": "flat"}
 program on the 2-core CPU, docs/deploy.md), ``flat`` (no loops) on CUDA."""
 
 
-def _program(cfg, treedef, layout, bucket, platforms: Sequence[str], impls: Mapping[str, str]):
+def _program(cfg, treedef, layout, bucket, platforms: Sequence[str], impls: Mapping[str, str],
+             tables: str = "host"):
     def branch(p: str):
-        fn = weighted_inference_fn(with_conv_impl(cfg, impls[p]), treedef, layout, bucket)
+        fn = weighted_inference_fn(with_conv_impl(cfg, impls[p]), treedef, layout, bucket, tables)
 
         def run(*inputs):
             with conv_impl(impls[p]):          # tracing happens inside this call
@@ -202,7 +237,8 @@ def _program(cfg, treedef, layout, bucket, platforms: Sequence[str], impls: Mapp
 
 def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
                   *, platforms: Sequence[str] = ("cpu", "cuda"),
-                  impl: str | Mapping[str, str] | None = None) -> tuple[bytes, tuple[str, ...]]:
+                  impl: str | Mapping[str, str] | None = None,
+                  tables: str = "host") -> tuple[bytes, tuple[str, ...]]:
     """``(serialized jax.export program, platforms it holds)`` for one bucket; the program
     takes the weights (:func:`weights_of` of ``variables``: only their shapes and dtypes are
     used) as its leading arguments.
@@ -211,7 +247,12 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
     :data:`DEFAULT_IMPL`; with different lowerings the program picks its branch by platform,
     ``lax.platform_dependent``). The program holds every platform of ``platforms`` or none: a
     platform whose lowering fails is an :class:`ExportError` naming it and the cause (never a
-    program silently without it); ask for ``platforms=("cpu",)`` for a CPU-only program."""
+    program silently without it); ask for ``platforms=("cpu",)`` for a CPU-only program.
+
+    ``tables``: ``host`` (the program takes the rulebooks) or ``device`` (it takes padded voxels
+    and builds them: :mod:`sfpnet_jax.deploy.host`)."""
+    if tables not in TABLES:
+        raise UserInputError(f"tables must be one of {', '.join(TABLES)}, got {tables!r}")
     platforms = tuple(str(p).lower() for p in platforms)
     if not platforms:
         raise UserInputError("platforms: at least one platform to lower for (cpu, cuda, rocm, tpu)")
@@ -221,10 +262,10 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
     if bad:
         raise UserInputError(f"conv lowering must be one of {', '.join(_IMPLS)}, got {bad[0]!r}")
     _, arrays, treedef = weights_of(variables)
-    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket)
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket, tables)
 
     def lower(plats: tuple[str, ...]):
-        return jax.export.export(_program(cfg, treedef, layout, bucket, plats, impls),
+        return jax.export.export(_program(cfg, treedef, layout, bucket, plats, impls, tables),
                                  platforms=plats)(*specs)
 
     try:
@@ -315,7 +356,7 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                  ignore_label: int = 255, label_maps: Mapping[str, Any] | None = None,
                  source: str = "", dataset: str = "", scan_note: str = "",
                  model_config: Mapping[str, Any] | None = None, precompile: bool = False,
-                 ratios: BucketRatios | None = None, log=print) -> dict:
+                 ratios: BucketRatios | None = None, tables: str = "host", log=print) -> dict:
     """Export ``variables`` to ``out``: ``bucket_<i>.jaxexport`` per bucket, the weights they
     share (``weights.npz``, :func:`weights_of`) and ``meta.json``.
 
@@ -327,7 +368,9 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     ``precompile``: compile every bucket for this machine in a fresh runtime process
     (``Segmenter.warmup(save=True)``), saving the executables under ``out/aot`` (a later start
     on the same kind of machine and JAX version loads them: no compile, no lowering) and filling
-    ``out/xla_cache`` (JAX's persistent compilation cache, the fallback).
+    ``out/xla_cache`` (JAX's persistent compilation cache, the fallback);
+    ``tables``: ``device`` builds the neighbour tables inside each program (the runtime only
+    voxelizes and pads; :mod:`sfpnet_jax.deploy.host`), ``host`` takes them as inputs.
 
     Everything is written into a temporary sibling folder (``.<out>.partial-*``) that is renamed
     to ``out`` at the end, so an export that fails or is interrupted leaves no folder that looks
@@ -338,6 +381,11 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         raise UserInputError(f"{len(class_names)} class names for a model with {cfg.classes} classes")
     if ratios is not None and not capacities:
         raise UserInputError("bucket ratios need the level-0 capacities (--capacities)")
+    if tables not in TABLES:
+        raise UserInputError(f"tables must be one of {', '.join(TABLES)}, got {tables!r}")
+    if tables == "device" and "onnx" in formats:
+        raise UserInputError("--format=onnx exports host-table programs only: export the ONNX "
+                             "model with --tables=host (docs/deploy.md)")
     if ratios is None and not scanned:
         raise UserInputError("no frames to size the capacity buckets from (give --capacities and "
                              "--bucket_ratios to export without reading any)")
@@ -356,7 +404,7 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
                              impl=impl, formats=formats, ignore_label=ignore_label,
                              label_maps=label_maps, source=source, dataset=dataset,
                              scan_note=scan_note, model_config=model_config,
-                             precompile=precompile, ratios=ratios, log=log)
+                             precompile=precompile, ratios=ratios, tables=tables, log=log)
         _replace_folder(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
@@ -403,7 +451,7 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
                   formats: Sequence[str], ignore_label: int, label_maps: Mapping[str, Any] | None,
                   source: str, dataset: str, scan_note: str,
                   model_config: Mapping[str, Any] | None, precompile: bool,
-                  ratios: BucketRatios | None, log) -> dict:
+                  ratios: BucketRatios | None, tables: str, log) -> dict:
     """The files of :func:`export_model`, written into ``work`` (named as ``out`` in the log)."""
     rule = "given by --capacities"
     if not capacities:
@@ -435,7 +483,8 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
     log(f"wrote {len(arrays)} weight arrays -> {out / WEIGHTS_FILE} ({weights['bytes'] / 2**20:.1f} MiB)")
     entries = []
     for i, b in enumerate(buckets):
-        data, plats = export_bucket(cfg, variables, layout, b, platforms=platforms, impl=impl)
+        data, plats = export_bucket(cfg, variables, layout, b, platforms=platforms, impl=impl,
+                                    tables=tables)
         name = f"bucket_{i}.jaxexport"
         (work / name).write_bytes(data)
         entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data),
@@ -455,7 +504,7 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
         "label_maps": dict(label_maps or {}), "voxel_size": float(voxel_size),
         "point_range": [float(x) for x in point_range] if point_range else None,
         "input_channels": int(cfg.input_c), "num_classes": int(cfg.classes),
-        "layout": layout.to_json(), "input_names": input_names(layout),
+        "layout": layout.to_json(), "tables": tables, "input_names": input_names(layout, tables),
         "conv_impl": impl if isinstance(impl, str) else dict(impl or DEFAULT_IMPL),
         "platforms": [str(p).lower() for p in platforms],
         "formats": list(formats), "onnx_inputs": onnx_input_names(layout) if "onnx" in formats else None,
@@ -466,7 +515,8 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
                         "dimensions; one that fits none is an error (never truncated)",
                         "scan": scan_note, "scanned_frames": len(scanned),
                         "scanned_level0_voxels": scan_stats},
-        "outputs": ["voxel_logits [V0, K] float32", "point_labels [P] int32"],
+        "outputs": ["voxel_logits [V0, K] float32", "point_labels [P] int32"] + (
+            ["needs [L + R + 2] int32"] if tables == "device" else []),
         "model_config": dict(model_config or dataclasses.asdict(cfg)),
         "source": source, "versions": _versions(),
     }

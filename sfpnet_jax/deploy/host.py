@@ -14,6 +14,14 @@ The program's positional inputs (:func:`pack`), in this order:
   at the last level, the stride-2 rulebook to the next level (same three arrays);
 * ``point_voxel [P_cap]`` int32: the level-0 row of every point (padding points: ``V0``).
 
+An export with **device tables** (``tables="device"``, :data:`TABLES`) builds the tables inside
+its program (:mod:`sfpnet_jax.sparse.device_tables`), so the host only voxelizes and pads
+(:func:`prepare_points`, :func:`pack_voxels`); its inputs are ``coords [V0, 3]`` int32 (the
+voxelizer's order), ``num_voxels []`` int32, ``feats [V0, F]``, ``xyz [V0, 3]`` and
+``point_voxel [P_cap]`` (each point's row in that order), and it returns a third output,
+``needs`` int32 (:func:`needs_overflow`: what the frame needed of each capacity; a frame that
+overflowed its bucket is run again in a larger one).
+
 Rulebook padding follows :mod:`sfpnet_jax.sparse.capacity` (sentinel rows ``capacity + p``
 for padding pairs at tile position ``p``, padding tiles of sentinels only), so a bucket's
 arrays are what :func:`~sfpnet_jax.sparse.batch.build_batch` would give with those capacities.
@@ -32,8 +40,13 @@ from sfpnet_jax.sparse import tables
 from sfpnet_jax.sparse.tables import KernelSpec
 from sfpnet_jax.sparse.voxelize import voxelize
 
-__all__ = ["Layout", "Bucket", "Prepared", "BucketError", "BucketRatios", "prepare",
-           "prepare_voxels", "pack", "choose_bucket", "input_names", "buckets_from_ratios"]
+__all__ = ["Layout", "Bucket", "Prepared", "PreparedVoxels", "BucketError", "BucketRatios", "TABLES",
+           "prepare", "prepare_voxels", "prepare_points", "pack", "pack_voxels", "choose_bucket",
+           "input_names", "buckets_from_ratios", "needs_overflow"]
+
+TABLES = ("host", "device")
+"""Where an export's neighbour tables are built: ``host`` (NumPy, inputs of the program) or
+``device`` (inside the program, from padded voxels)."""
 
 
 class BucketError(UserInputError):
@@ -77,8 +90,10 @@ class Layout:
         return names
 
 
-def input_names(layout: Layout) -> list[str]:
+def input_names(layout: Layout, tables: str = "host") -> list[str]:
     """The names of the program's positional inputs (for ONNX graphs and error messages)."""
+    if tables == "device":
+        return ["coords", "num_voxels", "feats", "xyz", "point_voxel"]
     names = ["feats", "xyz", "counts"]
     for rb in layout.rulebook_names():
         names += [f"{rb}/in_rows", f"{rb}/out_rows", f"{rb}/kernel"]
@@ -106,14 +121,19 @@ class Bucket:
 
     def overflow(self, prep: "Prepared", layout: Layout) -> str | None:
         """Why ``prep`` does not fit (the first dimension over capacity), None if it fits."""
-        for li, (n, cap) in enumerate(zip(prep.voxels, self.voxels)):
+        return self.overflow_of(prep.voxels, prep.tiles, prep.num_points, layout)
+
+    def overflow_of(self, voxels: Sequence[int], tiles: Sequence[int], num_points: int,
+                    layout: Layout) -> str | None:
+        """:meth:`overflow` of counts: voxels per level, tiles per rulebook, points."""
+        for li, (n, cap) in enumerate(zip(voxels, self.voxels)):
             if n > cap:
                 return f"{n} voxels at level {li} > {cap}"
-        for name, t, cap in zip(layout.rulebook_names(), prep.tiles, self.tiles):
+        for name, t, cap in zip(layout.rulebook_names(), tiles, self.tiles):
             if t > cap:
                 return f"{t} rulebook tiles of {name} > {cap}"
-        if prep.num_points > self.points:
-            return f"{prep.num_points} points > {self.points}"
+        if num_points > self.points:
+            return f"{num_points} points > {self.points}"
         return None
 
 
@@ -239,6 +259,71 @@ def pack(prep: Prepared, bucket: Bucket, layout: Layout) -> list[np.ndarray]:
     pv[:prep.num_points] = prep.point_voxel
     out.append(pv)
     return out
+
+
+@dataclasses.dataclass
+class PreparedVoxels:
+    """One voxelized frame for an export with device tables (no tables: the program builds them)."""
+
+    name: str
+    coords: np.ndarray      # [V0, 3] int32, the voxelizer's order
+    feats: np.ndarray       # [V0, F] float32
+    xyz: np.ndarray         # [V0, 3] float32
+    inverse: np.ndarray     # [P] int32 row of every point
+
+    @property
+    def num_voxels(self) -> int:
+        return int(self.coords.shape[0])
+
+    @property
+    def num_points(self) -> int:
+        return int(self.inverse.shape[0])
+
+
+def prepare_points(points: np.ndarray, layout: Layout, *, voxel_size: float,
+                   point_range: Sequence[float] | None = None, where: str = "frame") -> PreparedVoxels:
+    """:func:`prepare` without the tables: voxelize ``points`` (mean features, as evaluation)."""
+    points = _check_frame(points, layout.input_c, where)
+    v = voxelize(points, voxel_size, mode="mean", point_range=point_range or None, where=where)
+    return PreparedVoxels(name=where, coords=np.asarray(v.coords, np.int32),
+                          feats=np.asarray(v.feats, np.float32),
+                          xyz=np.asarray(v.feats[:, :3] if v.xyz is None else v.xyz, np.float32),
+                          inverse=np.asarray(v.inverse, np.int32))
+
+
+def pack_voxels(prep: PreparedVoxels, bucket: Bucket) -> list[np.ndarray]:
+    """The inputs of a device-tables program for ``prep`` padded to ``bucket`` (module doc);
+    :class:`BucketError` if its voxels or points do not fit (the coarser levels and the tiles
+    are counted by the program: :func:`needs_overflow`)."""
+    n, cap0 = prep.num_voxels, bucket.voxels[0]
+    if n > cap0 or prep.num_points > bucket.points:
+        raise BucketError(f"{prep.name}: does not fit bucket {bucket.name!r} ({n} voxels, "
+                          f"{prep.num_points} points; it holds {cap0} and {bucket.points})")
+    coords = np.zeros((cap0, 3), np.int32)
+    coords[:n] = prep.coords
+    feats = np.zeros((cap0, prep.feats.shape[1]), np.float32)
+    feats[:n] = prep.feats
+    xyz = np.zeros((cap0, 3), np.float32)
+    xyz[:n] = prep.xyz
+    pv = np.full(bucket.points, cap0, np.int32)
+    pv[:prep.num_points] = prep.inverse
+    return [coords, np.asarray(n, np.int32), feats, xyz, pv]
+
+
+def needs_overflow(needs: np.ndarray, bucket: Bucket, layout: Layout, num_points: int,
+                   where: str = "frame") -> str | None:
+    """Why a frame overflowed ``bucket`` by the program's ``needs`` output (voxels per level,
+    tiles per rulebook, then the flags ``extent_ok`` and ``duplicates``), or None. Coordinates
+    the device keys cannot hold are a :class:`UserInputError` (no bucket would help)."""
+    needs = np.asarray(needs).reshape(-1)
+    nl, nr = layout.num_levels, len(layout.rulebook_names())
+    if needs.shape[0] != nl + nr + 2:
+        raise BucketError(f"{where}: the program reported {needs.shape[0]} counts, the layout has "
+                          f"{nl + nr + 2}")
+    if not needs[nl + nr]:
+        raise UserInputError(f"{where}: voxel coordinates span more than the device tables' 31-bit "
+                             "keys hold (a coarser voxel size or a point range)")
+    return bucket.overflow_of(needs[:nl].tolist(), needs[nl:nl + nr].tolist(), num_points, layout)
 
 
 def choose_bucket(prep: Prepared, buckets: Sequence[Bucket], layout: Layout) -> Bucket:

@@ -25,7 +25,9 @@ from typing import Any, Iterable, Iterator, Sequence
 import jax
 import numpy as np
 
-from sfpnet_jax.deploy.host import (Bucket, Layout, Prepared, choose_bucket, pack, prepare)
+from sfpnet_jax.deploy.host import (TABLES, Bucket, BucketError, Layout, Prepared, PreparedVoxels,
+                                    choose_bucket, needs_overflow, pack, pack_voxels, prepare,
+                                    prepare_points)
 from sfpnet_jax.errors import UserInputError
 
 FORMAT = "sfpnet-jax-export"
@@ -113,6 +115,8 @@ def _check_fields(path: pathlib.Path, meta: dict) -> None:
         raise bad("point_range", f"expected null or 6 numbers, got {pr!r}")
     if not _is_int(meta["input_channels"]) or meta["input_channels"] < 3:
         raise bad("input_channels", f"expected an integer >= 3 (xyz first), got {meta['input_channels']!r}")
+    if meta.get("tables", "host") not in TABLES:
+        raise bad("tables", f"expected one of {', '.join(TABLES)}, got {meta.get('tables')!r}")
     try:
         layout = Layout.from_json(meta["layout"])
     except (KeyError, TypeError, ValueError, AttributeError) as e:
@@ -364,6 +368,9 @@ class Segmenter:
         self.voxel_size = float(meta["voxel_size"])
         self.point_range = tuple(meta["point_range"]) if meta["point_range"] else None
         self.input_channels = int(meta["input_channels"])
+        self.tables = str(meta.get("tables", "host"))
+        """``host``: this process builds the neighbour tables (NumPy); ``device``: the program
+        does, from padded voxels (the export's ``--tables``)."""
         self.backend = backend
         self._exported = programs
         self._weights = tuple(weights)          # on the device once, leading arguments of every call
@@ -598,12 +605,32 @@ class Segmenter:
 
     # ------------------------------------------------------------------------------------------
 
-    def prepare(self, points: np.ndarray, name: str = "frame") -> tuple[Prepared, Bucket, list[np.ndarray]]:
-        """Host work of one frame: voxelize, tables, the bucket and its padded inputs."""
+    def prepare(self, points: np.ndarray, name: str = "frame"
+                ) -> tuple[Prepared | PreparedVoxels, Bucket, list[np.ndarray]]:
+        """Host work of one frame: voxelize, tables (host-table exports only), the bucket and
+        its padded inputs. With device tables the bucket is the smallest that holds the frame's
+        voxels and points; the program reports the rest (:meth:`_finish`)."""
+        if self.tables == "device":
+            prep = prepare_points(points, self.layout, voxel_size=self.voxel_size,
+                                  point_range=self.point_range, where=name)
+            bucket = self._device_buckets(prep)[0]
+            return prep, bucket, pack_voxels(prep, bucket)
         prep = prepare(points, self.layout, voxel_size=self.voxel_size,
                        point_range=self.point_range, where=name)
         bucket = choose_bucket(prep, self.buckets, self.layout)
         return prep, bucket, pack(prep, bucket, self.layout)
+
+    def _device_buckets(self, prep: PreparedVoxels) -> list[Bucket]:
+        """The buckets, smallest first, that hold ``prep``'s level-0 voxels and points."""
+        fits = [b for b in sorted(self.buckets, key=lambda b: b.voxels[0])
+                if b.voxels[0] >= prep.num_voxels and b.points >= prep.num_points]
+        if not fits:
+            largest = max(self.buckets, key=lambda b: b.voxels[0])
+            raise BucketError(f"{prep.name}: frame of {prep.num_points} points / {prep.num_voxels} voxels "
+                              f"does not fit the largest exported bucket {largest.name!r} (it holds "
+                              f"{largest.voxels[0]} voxels, {largest.points} points); re-export with "
+                              "larger --capacities (frames are never truncated)")
+        return fits
 
     def _prepare_on_device(self, points: np.ndarray, name: str):
         """:meth:`prepare`, with the inputs already copied to the device (the stream's host
@@ -613,27 +640,51 @@ class Segmenter:
             inputs = jax.device_put(inputs)
         return prep, bucket, inputs
 
-    def run(self, bucket: Bucket, inputs: Sequence[np.ndarray]) -> tuple[jax.Array, jax.Array]:
-        """Dispatch the program of ``bucket`` (asynchronously): ``(voxel logits, point labels)``."""
+    def run(self, bucket: Bucket, inputs: Sequence[np.ndarray]) -> tuple[jax.Array, ...]:
+        """Dispatch the program of ``bucket`` (asynchronously): ``(voxel logits, point labels)``,
+        and ``needs`` with device tables."""
         return self._call(bucket.name)(*self._weights, *inputs)
 
-    def _finish(self, prep: Prepared, outputs, return_probs: bool):
-        logits, labels = outputs
+    def _finish(self, prep, outputs, return_probs: bool, bucket: Bucket | None = None):
+        if self.tables == "device":
+            outputs = self._fit_device(prep, bucket, outputs)
+        logits, labels = outputs[0], outputs[1]
         labels = np.asarray(labels)[:prep.num_points]
         if self._aot_files:
             self._submit_remaining_aot()
         if not return_probs:
             return labels
-        z = np.asarray(logits)[:prep.voxels[0]].astype(np.float32)
+        if isinstance(prep, PreparedVoxels):
+            z, rows = np.asarray(logits)[:prep.num_voxels], prep.inverse
+        else:
+            z, rows = np.asarray(logits)[:prep.voxels[0]], prep.point_voxel
+        z = z.astype(np.float32)
         z = np.exp(z - z.max(-1, keepdims=True))
         probs = z / z.sum(-1, keepdims=True)
-        return labels, probs[prep.point_voxel]
+        return labels, probs[rows]
+
+    def _fit_device(self, prep: PreparedVoxels, bucket: Bucket, outputs):
+        """The outputs of the first bucket whose capacities held ``prep`` (by the program's
+        ``needs``): a frame whose coarser levels or rulebooks overflowed runs again in the next
+        larger bucket; :class:`BucketError` if none holds it (never truncated)."""
+        tried = []
+        candidates = self._device_buckets(prep)
+        start = next(i for i, b in enumerate(candidates) if b.name == bucket.name)
+        for b in candidates[start:]:
+            if b is not bucket:
+                outputs = self.run(b, pack_voxels(prep, b))
+            why = needs_overflow(np.asarray(outputs[2]), b, self.layout, prep.num_points, prep.name)
+            if why is None:
+                return outputs
+            tried.append(f"{b.name}: {why}")
+        raise BucketError(f"{prep.name}: does not fit any exported bucket ({'; '.join(tried)}); "
+                          "re-export with larger --capacities (frames are never truncated)")
 
     def segment(self, points: np.ndarray, *, return_probs: bool = False, name: str = "frame"):
         """``labels [P]`` int32 of ``points [P, input_channels]`` (xyz first); with
         ``return_probs`` also the per-point class probabilities ``[P, K]``."""
         prep, bucket, inputs = self.prepare(points, name)
-        return self._finish(prep, self.run(bucket, inputs), return_probs)
+        return self._finish(prep, self.run(bucket, inputs), return_probs, bucket)
 
     def segment_stream(self, frames: Iterable, *, return_probs: bool = False,
                        prefetch: int = 1, on_bad_frame: str = "raise") -> Iterator:
@@ -690,7 +741,13 @@ class Segmenter:
                 prep, bucket, inputs = prepared
                 outputs = self.run(bucket, inputs)
                 submit()               # the next frame's host work overlaps this frame's run
-                yield self._finish(prep, outputs, return_probs)
+                try:
+                    result = self._finish(prep, outputs, return_probs, bucket)
+                except UserInputError as e:      # device tables: the frame fits no bucket
+                    if on_bad_frame == "raise":
+                        raise
+                    result = SkippedFrame(prep.name, str(e))
+                yield result
 
     def __repr__(self) -> str:
         caps = ", ".join(str(b.voxels[0]) for b in self.buckets)

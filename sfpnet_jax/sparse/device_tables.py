@@ -46,9 +46,39 @@ from sfpnet_jax.sparse.ops import Rulebook
 from sfpnet_jax.sparse.tables import DEFAULT_TILE, KernelSpec, TableError, covering_spec
 
 __all__ = ["TableCapacities", "TableReport", "assemble_batch", "build_batch_on_device", "build_levels",
-           "check_report", "count_tables"]
+           "capacities_for", "check_report", "count_tables", "report_vector"]
 
 _INT32_MAX = np.iinfo(np.int32).max
+
+
+def capacities_for(kernels: Sequence[Sequence[KernelSpec]], voxels: Sequence[int],
+                   tiles: Sequence[int], tile: int) -> "TableCapacities":
+    """:class:`TableCapacities` from flat tile counts in the export layout's order (per level:
+    its kernels sorted, then the stride-2 map but at the last level)."""
+    specs = _level_specs(kernels)
+    flat = list(tiles)
+    subm, down = [], []
+    for li, lv in enumerate(specs):
+        subm.append(tuple((s, int(flat.pop(0))) for s in lv))
+        if li + 1 < len(specs):
+            down.append(int(flat.pop(0)))
+    if flat:
+        want = sum(map(len, specs)) + len(specs) - 1
+        raise ValueError(f"capacities_for: {len(tiles)} tile counts for {want} rulebooks")
+    return TableCapacities(voxels=tuple(int(v) for v in voxels), subm_tiles=tuple(subm),
+                           down_tiles=tuple(down), tile=int(tile))
+
+
+def report_vector(report: TableReport) -> jax.Array:
+    """The report as one int32 vector: voxels per level, then tiles per rulebook in the export
+    layout's order (:func:`capacities_for`), then ``extent_ok`` and ``duplicates`` (0/1)."""
+    parts = [report.num_voxels]
+    for li, tiles in enumerate(report.subm_tiles):
+        parts.append(jnp.asarray(tiles, jnp.int32).reshape(-1))
+        if li < report.down_tiles.shape[0]:
+            parts.append(report.down_tiles[li:li + 1])
+    parts.append(jnp.stack([report.extent_ok, report.duplicates]).astype(jnp.int32))
+    return jnp.concatenate([jnp.asarray(p, jnp.int32).reshape(-1) for p in parts])
 
 
 def _level_specs(kernels: Sequence[Sequence[KernelSpec]]) -> tuple[tuple[KernelSpec, ...], ...]:
@@ -466,6 +496,7 @@ def assemble_batch(coords, valid, feats, xyz, labels, point_rows, point_labels, 
     coords [N0, 4] int32 (frame, c0, c1, c2), valid [N0] bool, feats [N0, F], xyz [N0, 3],
     labels [N0] int32 or None; point_rows [P] int32 (each point's input row, ``N0`` for padding
     points), point_labels [P] or None, point_sample [P] or None (all three None: no points).
+    Returns ``(batch, report, order)``; ``order`` [N0]: the input row of each level-0 row.
     Check the report (:func:`check_report`) before using the batch.
     """
     from sfpnet_jax.sparse.batch import SparseBatch
@@ -485,7 +516,7 @@ def assemble_batch(coords, valid, feats, xyz, labels, point_rows, point_labels, 
         point_voxel = jnp.where(rows < cap0, rank[jnp.minimum(rows, cap0 - 1)], cap0)
     batch = SparseBatch(feats=feats, labels=labels, levels=levels, xyz=xyz, point_voxel=point_voxel,
                         point_labels=point_labels, point_sample=point_sample, num_frames=num_frames)
-    return batch, report
+    return batch, report, order
 
 
 def build_batch_on_device(coords: np.ndarray, feats: np.ndarray, xyz: np.ndarray,
@@ -528,7 +559,7 @@ def build_batch_on_device(coords: np.ndarray, feats: np.ndarray, xyz: np.ndarray
         rows, frame = point_rows
         prow, plab, psample = pad_points(rows, frame, point_labels, policy.points(rows.shape[0]), cap0,
                                          num_frames, ignore_label)
-    batch, report = assemble_batch(pc, pvalid, pf, px, pl, prow, plab, psample, capacities=capacities,
+    batch, report, _ = assemble_batch(pc, pvalid, pf, px, pl, prow, plab, psample, capacities=capacities,
                                    num_frames=int(num_frames), ignore_label=int(ignore_label))
     check_report(report, capacities, where)
     return batch
