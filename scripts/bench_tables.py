@@ -3,7 +3,7 @@
 compiled for accelerators without one.
 
     python scripts/bench_tables.py [--sizes 30k,115k] [--repeats 5]
-        [--targets h100-80gb] [--no_cpu] [--json PATH]
+        [--targets h100-80gb] [--no_cpu] [--segmenter default,paper] [--json PATH]
 
 Frames: the simulated spinning LiDAR of scripts/bench_memory.py at 0.05 m voxels (30k: 32 beams,
 ~32.3k voxels; 115k: 96 beams, ~115k voxels, seed 0), the paper configuration's kernels
@@ -12,6 +12,9 @@ warm-up), the device builder's compile time and median time at the host batch's 
 (so both build the same arrays, checked equal), and their ratio. ``--targets``: each named
 accelerator target's compiled memory (temporaries) and, on GPUs, kernel launches of the device
 builder (needs the compiler plugin, docs/accelerators.md; missing plugins are reported).
+``--segmenter``: ``Segmenter.segment()`` latency and host share with host and with device tables
+(scripts/bench_infer.py's frames: ``default`` a 32-beam frame at 0.2 m, ``paper`` a
+``--paper_lidar`` frame at 0.1 m), and whether their labels agree.
 """
 
 from __future__ import annotations
@@ -100,12 +103,63 @@ def bench_target(target: str, size: str, kernels) -> dict:
     return out
 
 
+def bench_segmenter(which: str, repeats: int, tmp: pathlib.Path, lidar: str | None) -> dict:
+    """``Segmenter.segment()`` of one simulated frame (bench_infer's frames and configs, random
+    weights), exported once with host and once with device tables (the same single bucket):
+    p50 latency and the host's share of it (voxelize + tables + padding, :meth:`Segmenter.prepare`)."""
+    import numpy as np
+
+    from bench_infer import model_and_frames
+    from harness.frames import lidar_of
+    from sfpnet_jax.deploy import Segmenter, export as ex, host
+    from sfpnet_jax.train.state import init_variables
+
+    config, info, model_cfg, frames = model_and_frames(which, 1, lidar_of(lidar) if lidar else None)
+    points = frames[0].points
+    variables = init_variables(model_cfg, 0)
+    voxel, pr = float(config.voxel_size), tuple(config.point_range) or None
+    layout = ex.layout_of(model_cfg, int(config.tile))
+    scanned = [host.prepare(points, layout, voxel_size=voxel, point_range=pr)]
+    res = {"config": which, "points": int(len(points)), "voxels": int(scanned[0].voxels[0])}
+    segs = {}
+    for tables in ("host", "device"):
+        out = tmp / f"{which}-{tables}"
+        ex.export_model(out, model_cfg, variables, scanned=scanned, voxel_size=voxel, point_range=pr,
+                        class_names=info.class_names, tile=int(config.tile), platforms=("cpu",),
+                        tables=tables, source="random weights", log=lambda *_: None)
+        seg = Segmenter.load(out)
+        t0 = time.perf_counter()
+        seg.segment(points)
+        res[f"{tables}_first_segment_s"] = time.perf_counter() - t0
+        segs[tables] = seg
+    labels = {t: seg.segment(points) for t, seg in segs.items()}
+    res["labels_equal"] = float(np.mean(labels["host"] == labels["device"]))
+    rows = {t: {"segment": [], "prepare": []} for t in segs}
+    for _ in range(repeats):                      # interleaved: drift hits both alike
+        for t, seg in segs.items():
+            t0 = time.perf_counter()
+            seg.segment(points)
+            rows[t]["segment"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            seg.prepare(points)
+            rows[t]["prepare"].append(time.perf_counter() - t0)
+    for t, r in rows.items():
+        seg_s, prep_s = statistics.median(r["segment"]), statistics.median(r["prepare"])
+        res[t] = {"segment_p50_s": seg_s, "prepare_p50_s": prep_s, "host_share": prep_s / seg_s,
+                  "segment_times": r["segment"]}
+    res["device_over_host"] = res["device"]["segment_p50_s"] / res["host"]["segment_p50_s"]
+    return res
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="30k,115k")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--targets", default="", help="accelerator targets to compile for (e.g. h100-80gb)")
     ap.add_argument("--no_cpu", action="store_true", help="skip the CPU timings")
+    ap.add_argument("--segmenter", default="", help="configs (default,paper) whose Segmenter.segment() "
+                    "is timed with host and with device tables")
+    ap.add_argument("--paper_lidar", default="64x1900", help="BEAMSxAZIMUTH of the paper config's frame")
     ap.add_argument("--json", default="")
     args = ap.parse_args(argv)
     sizes = [s for s in args.sizes.split(",") if s]
@@ -134,6 +188,20 @@ def main(argv=None) -> int:
             print(f"{target} {size}: rows {r['rows']}, temporaries {r['temp_bytes'] / 1e9:.3f} GB, "
                   f"peak {r['peak_bytes'] / 1e9:.3f} GB, kernels {r.get('kernels', '-')}, "
                   f"loop iterations {r.get('loop_iterations', '-')}, compile {r['compile_s']:.1f} s")
+    result["segmenter"] = []
+    for which in filter(None, args.segmenter.split(",")):
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            r = bench_segmenter(which, args.repeats, pathlib.Path(tmp),
+                                args.paper_lidar if which == "paper" else None)
+        result["segmenter"].append(r)
+        for t in ("host", "device"):
+            print(f"Segmenter {which} ({r['points']} points, {r['voxels']} voxels), {t} tables: segment p50 "
+                  f"{r[t]['segment_p50_s']:.3f} s, host share {100 * r[t]['host_share']:.0f}%, "
+                  f"first segment {r[f'{t}_first_segment_s']:.1f} s")
+        print(f"  device / host tables: {r['device_over_host']:.2f}x; labels equal on "
+              f"{100 * r['labels_equal']:.2f}% of points")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1, default=str))
     return 0
