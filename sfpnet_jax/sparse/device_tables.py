@@ -330,7 +330,9 @@ def _compact(mask, in_rows, out_rows, num_tiles: int, tile: int, cap_in: int, ca
                                             mode="drop", unique_indices=True)
     needed = tile_end[-1]
     t = jnp.arange(num_tiles, dtype=jnp.int32)
-    kernel = jnp.searchsorted(tile_end, t, side="right").astype(jnp.int32)
+    # the kernel index of tile t: how many kernels end at or before it (a compare-and-count,
+    # [T, K], rather than searchsorted's loop: elementwise on accelerators and in ONNX)
+    kernel = (tile_end[None, :] <= t[:, None]).sum(axis=1, dtype=jnp.int32)
     kernel = jnp.where(t < needed, kernel, 0)
     rb = Rulebook(in_rows=flat_in.reshape(num_tiles, tile), out_rows=flat_out.reshape(num_tiles, tile),
                   kernel=kernel)
