@@ -33,6 +33,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import time
 import uuid
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
@@ -288,37 +289,174 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
     return bytes(exp.serialize()), tuple(exp.platforms)
 
 
-def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
-                *, impl: str = "flat") -> bytes:
-    """The same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops), bytes; a
-    failure of the exporter is an :class:`ExportError` naming the format and the bucket.
+ONNX_EXTERNAL_THRESHOLD = 1024
+"""Initializers of at least this many bytes are stored in the bucket's external data file
+(``bucket_<i>.onnx.data``): every weight tensor but biases and norms of tiny models."""
 
+ONNX_FILL_MIN_BYTES = 1024
+"""Constants of at least this many bytes that jax2onnx materialised from a broadcast (every
+element equal, or one slice repeated along some axes) are turned back into
+``ConstantOfShape`` / ``Expand`` nodes (:func:`constants_as_ops`)."""
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    """``a``'s elements as unsigned integers of their width (NaN- and signed-zero-exact
+    comparisons)."""
+    return a.view(np.dtype(f"u{a.dtype.itemsize}")) if a.dtype.kind in "fc" else a
+
+
+def broadcast_core(a: np.ndarray) -> np.ndarray:
+    """The smallest array that broadcasts (``np.broadcast_to``) to exactly ``a``: ``a`` with
+    every axis along which all slices are equal reduced to length 1."""
+    core = a
+    for axis in range(a.ndim):
+        if core.shape[axis] > 1:
+            bits = _bits(core)
+            first = np.take(bits, [0], axis=axis)
+            if np.array_equal(bits, np.broadcast_to(first, bits.shape)):
+                core = np.take(core, [0], axis=axis)
+    return core
+
+
+def constants_as_ops(model, *, keep: set[str], min_bytes: int = ONNX_FILL_MIN_BYTES) -> dict:
+    """Replace the large initializers of ``model`` (an ``onnx_ir.Model``) that are broadcasts
+    of something much smaller with the op computing them: ``ConstantOfShape`` (one value) or
+    ``Expand`` of the core (:func:`broadcast_core`). ``keep``: names never replaced (the
+    weights). Returns ``{"replaced": n, "bytes": saved}``.
+
+    jax2onnx 0.17 lowers ``broadcast_in_dim`` of a constant operand (``jnp.zeros``/``full``
+    of a capacity-sized shape, the zero operand of every scatter-add, a fill value) by
+    materialising the whole static-shape result as an initializer
+    (``plugins/jax/lax/broadcast_in_dim.py: _maybe_inline_constant_broadcast``); this undoes
+    that, bit-exactly."""
+    import onnx_ir as ir  # noqa: PLC0415  (the onnx extra)
+
+    graph = model.graph
+    first = next(iter(graph), None)
+    replaced, saved = 0, 0
+    for name, value in list(graph.initializers.items()):
+        if name in keep or value.const_value is None or value.const_value.nbytes < min_bytes:
+            continue
+        if any(value is o for o in graph.outputs):
+            continue
+        arr = value.const_value.numpy()
+        core = broadcast_core(arr)
+        if core.nbytes * 4 > arr.nbytes:
+            continue
+        shape = ir.tensor(np.asarray(arr.shape, np.int64), name=f"{name}_shape")
+        shape_v = ir.Value(name=f"{name}_shape", shape=ir.Shape([arr.ndim]), type=ir.TensorType(ir.DataType.INT64),
+                           const_value=shape)
+        graph.register_initializer(shape_v)
+        if core.size == 1:
+            node = ir.node("ConstantOfShape", [shape_v], attributes={"value": ir.tensor(core.reshape(1))})
+        else:
+            core_v = ir.Value(name=f"{name}_core", shape=ir.Shape(core.shape), type=value.type,
+                              const_value=ir.tensor(np.ascontiguousarray(core), name=f"{name}_core"))
+            graph.register_initializer(core_v)
+            node = ir.node("Expand", [core_v, shape_v])
+        out = node.outputs[0]
+        out.shape, out.type = value.shape, value.type
+        ir.convenience.replace_all_uses_with(value, out)
+        graph.initializers.pop(name)
+        out.name = name
+        if first is None:
+            graph.append(node)
+        else:
+            graph.insert_before(first, node)
+        replaced += 1
+        saved += arr.nbytes - core.nbytes
+    return {"replaced": replaced, "bytes": int(saved)}
+
+
+def initializer_stats(model) -> dict:
+    """``{"count": n, "bytes": total}`` of ``model``'s initializers (an ``onnx_ir.Model`` or an
+    ``onnx.ModelProto``), and the largest ones (name, shape, bytes)."""
+    if hasattr(model, "graph") and hasattr(model.graph, "initializers"):
+        sizes = [(n, list(v.const_value.shape), int(v.const_value.nbytes))
+                 for n, v in model.graph.initializers.items() if v.const_value is not None]
+    else:
+        import onnx.numpy_helper  # noqa: PLC0415
+
+        sizes = [(t.name, list(t.dims), int(onnx.numpy_helper.to_array(t).nbytes)) for t in model.graph.initializer]
+    sizes.sort(key=lambda s: -s[2])
+    return {"count": len(sizes), "bytes": sum(s[2] for s in sizes), "largest": sizes[:5]}
+
+
+ONNX_DATA_SUFFIX = ".data"
+"""The external data of ``bucket_<i>.onnx`` is ``bucket_<i>.onnx.data`` (jax2onnx's own name)."""
+
+
+def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
+                path: str | pathlib.Path, *, impl: str = "flat",
+                external_threshold: int = ONNX_EXTERNAL_THRESHOLD) -> dict:
+    """Write the same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops) to
+    ``path``, its initializers of ``external_threshold`` bytes or more (the weights) to
+    ``path + ".data"`` (ONNX external data: no model size meets protobuf's 2 GiB cap); returns
+    ``{"file", "bytes", "data_file", "data_bytes", "initializers", "external", "filled",
+    "before"}`` (the files' names and sizes; the initializers' count and bytes written and
+    before :func:`constants_as_ops`; how many were turned into ops).
+
+    The weights enter the traced function as arguments (as in the jax program), so jax2onnx
+    sees them as graph inputs, never as constants: it cannot materialise what is computed from
+    them (``broadcast_in_dim`` of a constant operand becomes a constant of the result's full
+    static shape in jax2onnx 0.17, e.g. a BatchNorm mean broadcast to ``[capacity, C]``); the
+    inputs are then made the model's initializers. The broadcasts of literals (``jnp.zeros``,
+    fills) that it still materialises are turned back into ops (:func:`constants_as_ops`).
     The function is traced to a jaxpr first and jax2onnx converts that jaxpr's primitives
     (gather, scatter-add, dot_general, ...): its own ``jnp.take`` override does not accept the
-    ``fill_value`` that the model's per-frame pooling and the point gather use."""
+    ``fill_value`` that the model's per-frame pooling and the point gather use.
+
+    Any failure of the exporter (tracing, jax2onnx, the passes, serialization, onnx's checker)
+    is an :class:`ExportError` naming the format and the bucket."""
     try:
         import jax2onnx  # noqa: PLC0415  (optional extra: pip install 'sfpnet-jax[onnx]')
+        import onnx  # noqa: PLC0415
+        import onnx_ir as ir  # noqa: PLC0415  (a dependency of jax2onnx)
     except ImportError:
         raise UserInputError("--format=onnx needs jax2onnx (pip install 'sfpnet-jax[onnx]')") from None
+    path = pathlib.Path(path)
+    data = path.with_name(path.name + ONNX_DATA_SUFFIX)
+    names, arrays, treedef = weights_of(variables)
+    w_names = [f"w{i:04d}" for i in range(len(arrays))]      # as weights.npz's keys
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket)
     from jax.extend import core as jcore  # noqa: PLC0415
 
-    fn = inference_fn(with_conv_impl(cfg, impl), variables, layout, bucket)
-    with conv_impl(impl):
-        closed = jax.make_jaxpr(fn)(*input_specs(layout, bucket))
     eval_jaxpr = getattr(jcore, "eval_jaxpr", None) or jax.core.eval_jaxpr
-
-    def replay(*xs):
-        return tuple(eval_jaxpr(closed.jaxpr, closed.consts, *xs))
-
     try:
-        model = jax2onnx.to_onnx(replay, input_specs(layout, bucket), model_name="sfpnet",
-                                 input_names=onnx_input_names(layout),
+        fn = weighted_inference_fn(with_conv_impl(cfg, impl), treedef, layout, bucket)
+        with conv_impl(impl):
+            closed = jax.make_jaxpr(fn)(*specs)
+
+        def replay(*xs):
+            return tuple(eval_jaxpr(closed.jaxpr, closed.consts, *xs))
+
+        model = jax2onnx.to_onnx(replay, specs, model_name="sfpnet", return_mode="ir",
+                                 input_names=w_names + onnx_input_names(layout),
                                  output_names=["voxel_logits", "point_labels"])
-        return model.SerializeToString()
-    except Exception as e:  # noqa: BLE001  (jax2onnx / protobuf errors, e.g. the 2 GiB cap)
+        by_name = dict(zip(w_names, arrays))
+        graph = model.graph
+        for v in [v for v in graph.inputs if v.name in by_name]:
+            graph.inputs.remove(v)
+            v.const_value = ir.tensor(by_name[v.name], name=v.name)
+            graph.register_initializer(v)
+        before = initializer_stats(model)
+        filled = constants_as_ops(model, keep=set(w_names))
+        after = initializer_stats(model)
+        ir.save(model, path, external_data=data.name, size_threshold_bytes=external_threshold)
+        onnx.checker.check_model(str(path))
+    except Exception as e:  # noqa: BLE001  (jax2onnx / onnx / protobuf errors)
+        for f in (path, data):
+            f.unlink(missing_ok=True)
         raise ExportError(f"--format=onnx: bucket {bucket.name}: the ONNX export failed "
                           f"({type(e).__name__}: {str(e).strip()[:300]}); export --format=jax "
                           "alone, or see docs/deploy.md (ONNX)") from e
+    external = sum(1 for v in graph.initializers.values()
+                   if v.const_value is not None and v.const_value.nbytes >= external_threshold)
+    return {"file": path.name, "bytes": path.stat().st_size,
+            "data_file": data.name if data.exists() else None,
+            "data_bytes": data.stat().st_size if data.exists() else 0,
+            "initializers": {k: after[k] for k in ("count", "bytes")}, "external": external,
+            "before": {k: before[k] for k in ("count", "bytes")}, "filled": filled}
 
 
 def _storable(a: np.ndarray) -> np.ndarray:
@@ -490,11 +628,19 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
         entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data),
                         "sha256": hashlib.sha256(data).hexdigest()})
         if "onnx" in formats:
-            onnx = export_onnx(cfg, variables, layout, b)
-            (work / f"bucket_{i}.onnx").write_bytes(onnx)
-            entries[-1].update(onnx_file=f"bucket_{i}.onnx", onnx_bytes=len(onnx),
-                               onnx_sha256=hashlib.sha256(onnx).hexdigest())
-            log(f"exported bucket {b.name} as ONNX -> {out / f'bucket_{i}.onnx'} ({len(onnx) / 2**20:.1f} MiB)")
+            t0 = time.perf_counter()
+            o = export_onnx(cfg, variables, layout, b, work / f"bucket_{i}.onnx")
+            entries[-1].update(onnx_file=o["file"], onnx_bytes=o["bytes"],
+                               onnx_sha256=file_sha256(work / o["file"]))
+            if o["data_file"]:
+                entries[-1].update(onnx_data_file=o["data_file"], onnx_data_bytes=o["data_bytes"],
+                                   onnx_data_sha256=file_sha256(work / o["data_file"]))
+            entries[-1]["onnx_initializers"] = {**o["initializers"], "external": o["external"]}
+            log(f"exported bucket {b.name} as ONNX in {time.perf_counter() - t0:.0f} s -> "
+                f"{out / o['file']} ({o['bytes'] / 2**20:.1f} MiB) + external data {o['data_file']} "
+                f"({o['data_bytes'] / 2**20:.1f} MiB; {o['initializers']['count']} initializers, "
+                f"{o['initializers']['bytes'] / 2**20:.1f} MiB; {o['filled']['replaced']} broadcast "
+                f"constants ({o['filled']['bytes'] / 2**20:.1f} MiB) kept as ops)")
         log(f"exported bucket {b.name}: {b.voxels[0]} voxels, {b.points} points -> {out / name} "
             f"({len(data) / 2**20:.1f} MiB, platforms {', '.join(plats)})")
     meta = {
