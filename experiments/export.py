@@ -12,7 +12,8 @@ docs/deploy.md, "The bucket rule"); ``--capacities`` gives the level-0 voxel cap
 instead of the scan's quantiles; with ``--bucket_ratios`` too (the other dimensions per level-0
 voxel, or an earlier export whose largest bucket's ratios are taken) no frame is read and no
 ``--data_root`` is needed (e.g. the authors' checkpoint without their dataset).
-``--format=jax,onnx`` also writes ``bucket_<i>.onnx`` (jax2onnx, the ``flat`` lowering).
+``--format=jax,onnx`` also writes ``bucket_<i>.onnx`` (jax2onnx, the ``flat`` lowering) with its
+weights as ONNX external data in ``bucket_<i>.onnx.data`` (no size meets protobuf's 2 GiB cap).
 ``--tta`` other than 1 is rejected (see docs/deploy.md).
 """
 

@@ -2,10 +2,11 @@
 folder holds, the files (graph ``.onnx``, external data) against ``weights.npz``, the wall time.
 
     PYTHONPATH=. python scripts/onnx_size.py --config paper --capacity 39936 [--voxel 0.1]
-        [--check] [--keep DIR] [--json J]
+        [--frames spinning|small] [--check] [--keep DIR] [--json J]
 
 Exports one bucket of level-0 capacity ``--capacity`` (the other dimensions from the benchmark's
-simulated spinning frame, ``host.make_buckets``) of the ``default`` (synthetic config) or
+simulated spinning frame, or with ``--frames small`` from two S.MID-like frames of 1,200
+points, the issue's failing case; ``host.make_buckets``) of the ``default`` (synthetic config) or
 ``paper`` (PandaSet config) model with random weights, ``formats=("jax", "onnx")``, CPU only.
 ``jax2onnx.to_onnx`` is wrapped to record what it returns, so the same script measures an older
 export (``PYTHONPATH=<older checkout>``: the model straight from jax2onnx, weights as
@@ -23,6 +24,7 @@ import pathlib
 import sys
 import tempfile
 import time
+import types
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
@@ -53,6 +55,9 @@ def main() -> int:
     ap.add_argument("--config", choices=("default", "paper"), default="paper")
     ap.add_argument("--capacity", type=int, default=39936)
     ap.add_argument("--voxel", type=float, default=None, help="voxel size (default 0.1 paper, 0.2 default)")
+    ap.add_argument("--frames", choices=("spinning", "small"), default="spinning",
+                    help="frames that size the bucket: the benchmark's simulated spinning frame, or two "
+                    "S.MID-like frames of 1,200 points (tests/test_deploy.py's scene)")
     ap.add_argument("--check", action="store_true", help="onnxruntime against the jax program on one frame")
     ap.add_argument("--keep", default=None, help="export here (default: a temporary folder, deleted)")
     ap.add_argument("--json", default=None)
@@ -71,8 +76,12 @@ def main() -> int:
     variables = init_variables(cfg, 0)
     layout = ex.layout_of(cfg, int(config.tile))
     pr = tuple(config.point_range) or None
+    if args.frames == "small":
+        from tests.test_deploy import scene
+
+        frames = [types.SimpleNamespace(points=scene(1200, s)[:, :cfg.input_c]) for s in (1, 2)]
     scanned = [host.prepare(f.points, layout, voxel_size=voxel, point_range=pr) for f in frames]
-    res = {"config": args.config, "voxel_size": voxel, "capacity": args.capacity,
+    res = {"config": args.config, "frames": args.frames, "voxel_size": voxel, "capacity": args.capacity,
            "params": int(sum(np.size(x) for x in jax.tree_util.tree_leaves(variables["params"]))),
            "frame_voxels": int(scanned[0].voxels[0]), "export_module": ex.__file__}
     seen = []

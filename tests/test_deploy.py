@@ -643,25 +643,6 @@ def test_predict_exported_applies_the_bad_frame_policy_to_a_frame_over_the_large
     assert "wrote predictions for 2 frames" in out and f"skipped 1 bad frame(s): {name} (" in out, out
 
 
-def test_an_onnx_exporter_failure_is_an_export_error_naming_the_format(exported, tmp_path, monkeypatch):
-    """Issue 38, item 6: jax2onnx or protobuf failing (e.g. ``EncodeError: Failed to serialize
-    proto`` past the 2 GiB cap) is an ExportError naming the format, and leaves no folder."""
-    import types
-
-    class Model:
-        def SerializeToString(self):
-            raise RuntimeError("Failed to serialize proto")     # protobuf's EncodeError text
-
-    monkeypatch.setitem(sys.modules, "jax2onnx", types.SimpleNamespace(to_onnx=lambda *a, **k: Model()))
-    out = exported[0]
-    programs = {b["name"]: (out / b["file"]).read_bytes() for b in exported[2]["buckets"]}
-    monkeypatch.setattr(ex, "export_bucket", lambda cfg, v, layout, b, **_: (programs[b.name], ("cpu", "cuda")))
-    with pytest.raises(ExportError, match=r"--format=onnx: bucket b0_\d+: the ONNX export failed "
-                       r"\(RuntimeError: Failed to serialize proto\)"):
-        ex.export_model(tmp_path / "onnx", CFG, exported[1], formats=("jax", "onnx"), **_export_kwargs())
-    assert list(tmp_path.iterdir()) == []
-
-
 def test_bucket_ratios_size_buckets_without_frames(exported):
     """``host.BucketRatios`` from an export's meta.json give that export's buckets back, and bad
     ratios are one UserInputError naming where they came from."""

@@ -177,8 +177,9 @@ def _device_batch(layout: Layout, bucket: Bucket, inputs: Sequence):
 def inference_fn(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket
                  ) -> Callable[..., tuple[jax.Array, jax.Array]]:
     """Eval-mode inference of ``bucket``'s inputs with ``variables`` closed over (constants):
-    ``(*inputs) -> (voxel logits [V0, K] float32, point labels [P] int32)`` (the ONNX export's
-    form: its weights become the model's initializers)."""
+    ``(*inputs) -> (voxel logits [V0, K] float32, point labels [P] int32)``. Not what the ONNX
+    export converts (:func:`export_onnx` traces :func:`weighted_inference_fn`: jax2onnx
+    materialises broadcasts of constants at their full shape)."""
     apply = _apply_fn(cfg, layout, bucket)
     variables = {k: jax.tree_util.tree_map(jnp.asarray, v) for k, v in variables.items()
                  if k in ("params", "batch_stats")}

@@ -34,7 +34,9 @@ FORMAT = "sfpnet-jax-export"
 FORMAT_VERSION = 3
 READS_VERSIONS = (1, 2, 3)
 """Version 3: ``meta.json`` records the sha256 of every program (checked on load), of the
-weights and of the ONNX models; version 2 (still read): the weights are arguments of every
+weights and of the ONNX models (and of their external data files, ``onnx_data_file``, where
+the export wrote the weights apart: the default since the ONNX models reached protobuf's 2 GiB
+cap; a model in one file is still read); version 2 (still read): the weights are arguments of every
 program, stored once in ``weights.npz``; version 1 (still read): the weights are constants
 inside each program."""
 META_FILE = "meta.json"
@@ -145,8 +147,11 @@ def _check_fields(path: pathlib.Path, meta: dict) -> None:
         if "sha256" in entry or digests:
             if not _is_sha256(entry.get("sha256")):
                 raise bad(f"{where}.sha256", f"expected 64 hex digits, got {entry.get('sha256')!r}")
-        if "onnx_file" in entry and not isinstance(entry["onnx_file"], str):
-            raise bad(f"{where}.onnx_file", f"expected a file name, got {entry['onnx_file']!r}")
+        for key in ("onnx_file", "onnx_data_file"):
+            if key in entry and not isinstance(entry[key], str):
+                raise bad(f"{where}.{key}", f"expected a file name, got {entry[key]!r}")
+        if "onnx_data_file" in entry and not _is_sha256(entry.get("onnx_data_sha256")):
+            raise bad(f"{where}.onnx_data_sha256", f"expected 64 hex digits, got {entry.get('onnx_data_sha256')!r}")
     weights = meta.get("weights")
     if weights is not None:
         if not isinstance(weights, dict):
@@ -590,11 +595,23 @@ class Segmenter:
             file = root / entry["onnx_file"]
             if not file.is_file():
                 raise ExportError(f"{file}: missing (listed in {root / META_FILE})")
-            if "onnx_sha256" in entry:
-                sha = file_sha256(file)
-                if sha != entry["onnx_sha256"]:
-                    raise ExportError(f"{file}: sha256 {sha[:16]}..., {root / META_FILE} records "
-                                      f"{str(entry['onnx_sha256'])[:16]}... (corrupt or replaced)")
+            # the graph, and its external data (the weights) where the export wrote them apart
+            # (bucket_<i>.onnx.data; older exports: one file): onnxruntime reads that file
+            # from beside the graph
+            checked = [(file, entry.get("onnx_sha256"))]
+            if entry.get("onnx_data_file"):
+                data = root / entry["onnx_data_file"]
+                if not data.is_file():
+                    raise ExportError(f"{data}: missing (the external data of {file.name}, listed in "
+                                      f"{root / META_FILE})")
+                checked.append((data, entry["onnx_data_sha256"]))
+            for f, want in checked:
+                if want is None:
+                    continue
+                sha = file_sha256(f)
+                if sha != want:
+                    raise ExportError(f"{f}: sha256 {sha[:16]}..., {root / META_FILE} records "
+                                      f"{str(want)[:16]}... (corrupt or replaced)")
             try:
                 sess = ort.InferenceSession(str(file), sess_options=opts, providers=["CPUExecutionProvider"])
             except Exception as e:  # noqa: BLE001  (onnxruntime's errors of a corrupt file)
