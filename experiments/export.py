@@ -89,9 +89,6 @@ def check_flags(args) -> list[int]:
         if p not in ("cpu", "cuda", "rocm", "tpu"):
             raise UserInputError(f"--platforms: unknown platform {p!r} (cpu, cuda, rocm, tpu)")
     caps = _capacities(args.capacities)
-    if args.tables == "device" and "onnx" in args.format:
-        raise UserInputError("--tables=device exports jax programs only: the ONNX models take host "
-                             "tables (--tables=host)")
     if args.bucket_ratios and not caps:
         raise UserInputError("--bucket_ratios needs --capacities (the level-0 capacities they scale)")
     return caps

@@ -100,10 +100,37 @@ def test_overflowing_rulebooks_run_in_the_next_bucket(tmp_path):
     np.testing.assert_array_equal(out[1], labels)
 
 
-def test_device_tables_refuse_onnx_and_unknown_choices(tmp_path):
+def test_unknown_tables_choice_is_refused(tmp_path):
     variables = init_variables(CFG, 0)
-    with pytest.raises(UserInputError, match="--tables=host"):
-        ex.export_model(tmp_path / "o", CFG, variables, formats=("jax", "onnx"), tables="device",
-                        **_export_kwargs())
     with pytest.raises(UserInputError, match="tables must be one of host, device"):
         ex.export_model(tmp_path / "t", CFG, variables, tables="gpu", **_export_kwargs())
+
+
+@pytest.mark.onnx
+def test_onnx_of_a_device_tables_export_equals_its_jax_program_and_the_host_form(tmp_path):
+    """The whole program, tables included, as ONNX (jax2onnx converts the sort, the binary
+    searches' loops, the cumsums and the scatters): onnxruntime gives the jax program's counts
+    exactly and its labels, and the host-table export's labels."""
+    from tests.test_onnx_export import TINY, _export, _extra
+
+    _extra()
+    variables = _randomized(init_variables(TINY, 0))
+    frames = SMALL_FRAMES
+    _export(tmp_path / "d", TINY, variables, frames, tables="device")
+    _export(tmp_path / "h", TINY, variables, frames, tables="host")
+    meta = json.loads((tmp_path / "d" / "meta.json").read_text())
+    assert meta["tables"] == "device" and meta["onnx_inputs"] == ["coords", "num_voxels", "feats", "xyz",
+                                                                  "point_voxel"]
+    jax_d = Segmenter.load(tmp_path / "d")
+    ort_d = Segmenter.load(tmp_path / "d", backend="onnxruntime", threads=1)
+    ort_h = Segmenter.load(tmp_path / "h", backend="onnxruntime", threads=1)
+    for i, points in enumerate(frames):
+        prep, bucket, inputs = jax_d.prepare(points, f"f{i}")
+        want_logits, want_labels, want_needs = (np.asarray(x) for x in jax_d.run(bucket, inputs))
+        logits, labels, needs = ort_d.run(bucket, inputs)
+        np.testing.assert_array_equal(needs, want_needs)
+        n = prep.num_voxels
+        rel = np.abs(logits[:n] - want_logits[:n]).max() / np.abs(want_logits[:n]).max()
+        assert rel <= 1e-4, rel
+        assert (labels[:prep.num_points] == want_labels[:prep.num_points]).mean() >= 0.999
+        np.testing.assert_array_equal(ort_d.segment(points), ort_h.segment(points))

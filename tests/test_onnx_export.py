@@ -22,6 +22,7 @@ TINY = SFPNetConfig(input_c=4, m=8, classes=5, layers=(8, 16), block_reps=1, foc
                     focal_r=((3, 1),), focal_th=((3, 1),), focal_h=((3, 1),), unet_layers=(1,),
                     drop_path_rate=0.0)
 TILE = 32
+pytestmark = pytest.mark.onnx       # CI runs these once the onnx extra is installed (.ci/run, step 3)
 
 
 def _extra():

@@ -389,7 +389,7 @@ ONNX_DATA_SUFFIX = ".data"
 
 def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
                 path: str | pathlib.Path, *, impl: str = "flat",
-                external_threshold: int = ONNX_EXTERNAL_THRESHOLD) -> dict:
+                external_threshold: int = ONNX_EXTERNAL_THRESHOLD, tables: str = "host") -> dict:
     """Write the same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops) to
     ``path``, its initializers of ``external_threshold`` bytes or more (the weights) to
     ``path + ".data"`` (ONNX external data: no model size meets protobuf's 2 GiB cap); returns
@@ -419,12 +419,12 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
     data = path.with_name(path.name + ONNX_DATA_SUFFIX)
     names, arrays, treedef = weights_of(variables)
     w_names = [f"w{i:04d}" for i in range(len(arrays))]      # as weights.npz's keys
-    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket)
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket, tables)
     from jax.extend import core as jcore  # noqa: PLC0415
 
     eval_jaxpr = getattr(jcore, "eval_jaxpr", None) or jax.core.eval_jaxpr
     try:
-        fn = weighted_inference_fn(with_conv_impl(cfg, impl), treedef, layout, bucket)
+        fn = weighted_inference_fn(with_conv_impl(cfg, impl), treedef, layout, bucket, tables)
         with conv_impl(impl):
             closed = jax.make_jaxpr(fn)(*specs)
 
@@ -432,8 +432,9 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
             return tuple(eval_jaxpr(closed.jaxpr, closed.consts, *xs))
 
         model = jax2onnx.to_onnx(replay, specs, model_name="sfpnet", return_mode="ir",
-                                 input_names=w_names + onnx_input_names(layout),
-                                 output_names=["voxel_logits", "point_labels"])
+                                 input_names=w_names + onnx_input_names(layout, tables),
+                                 output_names=["voxel_logits", "point_labels"]
+                                 + (["needs"] if tables == "device" else []))
         by_name = dict(zip(w_names, arrays))
         graph = model.graph
         for v in [v for v in graph.inputs if v.name in by_name]:
@@ -468,9 +469,9 @@ def _storable(a: np.ndarray) -> np.ndarray:
     return a.view(np.dtype(f"u{a.dtype.itemsize}"))
 
 
-def onnx_input_names(layout: Layout) -> list[str]:
+def onnx_input_names(layout: Layout, tables: str = "host") -> list[str]:
     """ONNX input names (``/`` is replaced by ``_``)."""
-    return [n.replace("/", "_") for n in input_names(layout)]
+    return [n.replace("/", "_") for n in input_names(layout, tables)]
 
 
 def _versions() -> dict:
@@ -522,9 +523,6 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
         raise UserInputError("bucket ratios need the level-0 capacities (--capacities)")
     if tables not in TABLES:
         raise UserInputError(f"tables must be one of {', '.join(TABLES)}, got {tables!r}")
-    if tables == "device" and "onnx" in formats:
-        raise UserInputError("--format=onnx exports host-table programs only: export the ONNX "
-                             "model with --tables=host (docs/deploy.md)")
     if ratios is None and not scanned:
         raise UserInputError("no frames to size the capacity buckets from (give --capacities and "
                              "--bucket_ratios to export without reading any)")
@@ -630,7 +628,7 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
                         "sha256": hashlib.sha256(data).hexdigest()})
         if "onnx" in formats:
             t0 = time.perf_counter()
-            o = export_onnx(cfg, variables, layout, b, work / f"bucket_{i}.onnx")
+            o = export_onnx(cfg, variables, layout, b, work / f"bucket_{i}.onnx", tables=tables)
             entries[-1].update(onnx_file=o["file"], onnx_bytes=o["bytes"],
                                onnx_sha256=file_sha256(work / o["file"]))
             if o["data_file"]:
@@ -654,7 +652,7 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
         "layout": layout.to_json(), "tables": tables, "input_names": input_names(layout, tables),
         "conv_impl": impl if isinstance(impl, str) else dict(impl or DEFAULT_IMPL),
         "platforms": [str(p).lower() for p in platforms],
-        "formats": list(formats), "onnx_inputs": onnx_input_names(layout) if "onnx" in formats else None,
+        "formats": list(formats), "onnx_inputs": onnx_input_names(layout, tables) if "onnx" in formats else None,
         "weights": weights, "buckets": entries,
         "bucket_rule": {"capacities": rule,
                         "other_dimensions": other,
