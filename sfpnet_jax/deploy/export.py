@@ -424,8 +424,11 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
 
     eval_jaxpr = getattr(jcore, "eval_jaxpr", None) or jax.core.eval_jaxpr
     try:
+        from sfpnet_jax.sparse import device_tables  # noqa: PLC0415
+
         fn = weighted_inference_fn(with_conv_impl(cfg, impl), treedef, layout, bucket, tables)
-        with conv_impl(impl):
+        # one form of the tables' binary searches (jax2onnx has no platform_index): the loop
+        with conv_impl(impl), device_tables.search_form("loop"):
             closed = jax.make_jaxpr(fn)(*specs)
 
         def replay(*xs):

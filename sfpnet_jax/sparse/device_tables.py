@@ -30,6 +30,8 @@ The method (the sorting-based map search of Minuet rather than a hash table):
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import functools
 import math
@@ -243,11 +245,14 @@ def _encoding(coords: jax.Array, valid: jax.Array, margin: int, num_frames: int)
     return _Encoding(lo0=lo0, ext=ext, margin=int(margin), ok=ok)
 
 
-def _lower_bound(s_hi, s_lo, q_hi, q_lo):
+def _lower_bound(s_hi, s_lo, q_hi, q_lo, form: str = "auto"):
     """First sorted position whose key is >= the query's, lexicographic on (hi, lo).
-    s_*: [N] sorted; q_*: any shape. ``ceil(log2(N + 1))`` halving steps in a loop (unrolled,
-    XLA:CPU fuses the steps into one kernel that recomputes each gather chain: 4x slower)."""
+    s_*: [N] sorted; q_*: any shape. ``ceil(log2(N + 1))`` halving steps: a loop on the CPU
+    (XLA:CPU fuses unrolled steps into one kernel that recomputes each gather chain: measured 4x
+    slower), unrolled elsewhere (XLA:GPU fuses them into a few kernels: 14 launches per search
+    instead of 51 for a 16-step loop, deviceless H100)."""
     n = s_hi.shape[0]
+    steps = max(1, math.ceil(math.log2(n + 1)))
 
     def step(_, bounds):
         lo, hi = bounds
@@ -259,14 +264,44 @@ def _lower_bound(s_hi, s_lo, q_hi, q_lo):
         return jnp.where(active & less, mid + 1, lo), jnp.where(active & ~less, mid, hi)
 
     bounds = (jnp.zeros(q_hi.shape, jnp.int32), jnp.full(q_hi.shape, n, jnp.int32))
-    return lax.fori_loop(0, max(1, math.ceil(math.log2(n + 1))), step, bounds)[0]
+
+    def looped():
+        return lax.fori_loop(0, steps, step, bounds)[0]
+
+    def unrolled():
+        b = bounds
+        for i in range(steps):
+            b = step(i, b)
+        return b[0]
+
+    if form == "loop":
+        return looped()
+    if form == "unrolled":
+        return unrolled()
+    return lax.platform_dependent(cpu=looped, default=unrolled)
+
+
+_SEARCH_FORM: contextvars.ContextVar[str] = contextvars.ContextVar("search_form", default="auto")
+
+
+@contextlib.contextmanager
+def search_form(form: str):
+    """Trace the binary searches as ``"loop"``, ``"unrolled"`` or ``"auto"`` (by platform, the
+    default): converters that know no ``platform_index`` (jax2onnx) need one fixed form."""
+    if form not in ("auto", "loop", "unrolled"):
+        raise ValueError(f"search_form: expected auto, loop or unrolled, got {form!r}")
+    token = _SEARCH_FORM.set(form)
+    try:
+        yield
+    finally:
+        _SEARCH_FORM.reset(token)
 
 
 # --------------------------------------------------------------------------------------------
 # Neighbour tables
 
 
-def _neighbor_table(coords, valid, enc: _Encoding, cover: KernelSpec):
+def _neighbor_table(coords, valid, enc: _Encoding, cover: KernelSpec, form: str = "auto"):
     """[K, N] int32 neighbour table of ``cover`` (-1 where absent) of a sorted level."""
     n = coords.shape[0]
     frame, c = coords[:, 0], coords[:, 1:]
@@ -285,7 +320,7 @@ def _neighbor_table(coords, valid, enc: _Encoding, cover: KernelSpec):
     q_valid = valid[None, :] & (rel0 >= 0) & (rel0 < enc.ext[0]) & (rel1 >= 0) & (rel1 < enc.ext[1])
     q_hi = jnp.where(q_valid, frame[None, :] * enc.ext[0] + rel0, -1)
     q_lo = jnp.where(q_valid, rel1 * enc.r2 + (q2 - enc.lo0[2]) + enc.margin, -1)
-    pos = _lower_bound(s_hi, s_lo, q_hi, q_lo)                   # [C, N]
+    pos = _lower_bound(s_hi, s_lo, q_hi, q_lo, form)             # [C, N]
     rows = [jnp.full(q_hi.shape, -1, jnp.int32) for _ in range(k2)]
     for j in range(span):
         cand = pos + j
@@ -339,7 +374,7 @@ def _compact(mask, in_rows, out_rows, num_tiles: int, tile: int, cap_in: int, ca
     return rb, needed
 
 
-def _subm_rulebooks(coords, valid, enc, specs_tiles, tile: int, count_only: bool):
+def _subm_rulebooks(coords, valid, enc, specs_tiles, tile: int, count_only: bool, form: str = "auto"):
     """Rulebooks of one level's submanifold kernels: ``({spec: Rulebook}, [K] tiles needed)``."""
     n = coords.shape[0]
     specs = [s for s, _ in specs_tiles]
@@ -350,7 +385,7 @@ def _subm_rulebooks(coords, valid, enc, specs_tiles, tile: int, count_only: bool
     rows = jnp.arange(n, dtype=jnp.int32)
     for group in by_dil.values():
         cover = covering_spec(group)
-        table = _neighbor_table(coords, valid, enc, cover)
+        table = _neighbor_table(coords, valid, enc, cover, form)
         cover_mask = (table >= 0).at[cover.center].set(False)
         # a smaller window's rows are rows of the cover's table: the same pairs, so the same
         # counts and ranks (one cumsum per dilation, not one per kernel)
@@ -407,8 +442,11 @@ def _sort_level0(coords, valid, num_frames: int, margin: int):
     return s_coords, s_valid, order, dup, enc
 
 
-def _build(coords, valid, capacities: TableCapacities, num_frames: int, count_only: bool):
+def _build(coords, valid, capacities: TableCapacities, num_frames: int, count_only: bool,
+           form: str | None = None):
     from sfpnet_jax.sparse.batch import Level   # batch.py imports this module lazily
+
+    form = _SEARCH_FORM.get() if form is None else form
 
     coords = jnp.asarray(coords, jnp.int32)
     valid = jnp.asarray(valid, bool)
@@ -424,7 +462,7 @@ def _build(coords, valid, capacities: TableCapacities, num_frames: int, count_on
     n_level = valid.sum(dtype=jnp.int32)
     for li, specs_tiles in enumerate(capacities.subm_tiles):
         cap = capacities.voxels[li]
-        rbs, needed = _subm_rulebooks(coords, valid, enc, specs_tiles, tile, count_only)
+        rbs, needed = _subm_rulebooks(coords, valid, enc, specs_tiles, tile, count_only, form)
         num_voxels.append(n_level)
         subm_tiles.append(needed)
         down = None
@@ -480,20 +518,16 @@ def count_tables(coords: jax.Array, valid: jax.Array, capacities: TableCapacitie
     return _build(coords, valid, capacities, int(num_frames), count_only=True)[2]
 
 
-@functools.partial(jax.jit, static_argnames=("capacities", "num_frames", "count_only"))
-def _build_jit(coords, valid, capacities, num_frames, count_only):
-    return _build(coords, valid, capacities, num_frames, count_only)
 
 
 # --------------------------------------------------------------------------------------------
 # The batch
 
 
-@functools.partial(jax.jit, static_argnames=("capacities", "num_frames", "ignore_label"))
 def assemble_batch(coords, valid, feats, xyz, labels, point_rows, point_labels, point_sample, *,
                    capacities: TableCapacities, num_frames: int, ignore_label: int = 255):
     """A :class:`~sfpnet_jax.sparse.batch.SparseBatch` from padded, unsorted level-0 voxels,
-    on the device: ``(batch, report)``.
+    on the device (jitted; the binary searches in the form of :func:`search_form`).
 
     coords [N0, 4] int32 (frame, c0, c1, c2), valid [N0] bool, feats [N0, F], xyz [N0, 3],
     labels [N0] int32 or None; point_rows [P] int32 (each point's input row, ``N0`` for padding
@@ -501,9 +535,17 @@ def assemble_batch(coords, valid, feats, xyz, labels, point_rows, point_labels, 
     Returns ``(batch, report, order)``; ``order`` [N0]: the input row of each level-0 row.
     Check the report (:func:`check_report`) before using the batch.
     """
+    return _assemble_jit(coords, valid, feats, xyz, labels, point_rows, point_labels, point_sample,
+                         capacities=capacities, num_frames=num_frames, ignore_label=ignore_label,
+                         form=_SEARCH_FORM.get())
+
+
+@functools.partial(jax.jit, static_argnames=("capacities", "num_frames", "ignore_label", "form"))
+def _assemble_jit(coords, valid, feats, xyz, labels, point_rows, point_labels, point_sample, *,
+                  capacities: TableCapacities, num_frames: int, ignore_label: int, form: str):
     from sfpnet_jax.sparse.batch import SparseBatch
 
-    levels, order, report = _build(coords, valid, capacities, num_frames, count_only=False)
+    levels, order, report = _build(coords, valid, capacities, num_frames, count_only=False, form=form)
     cap0 = capacities.voxels[0]
     ok = levels[0].valid
     feats = jnp.where(ok[:, None], jnp.asarray(feats, jnp.float32)[order], 0.0)
