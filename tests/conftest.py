@@ -7,10 +7,25 @@ import os
 import pathlib
 import shutil
 
-import jax
-import pytest
 
-from sfpnet_jax.cli import huge_pages_environment
+def _with_fast_compiles(flags: str) -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) with LLVM's optimisation level 0 for the CPU backend,
+    unless a level is already set. The tests' programs are tiny, so their run time hardly
+    changes, while their compilation, which dominates a cold run of the suite, is much shorter.
+    XLA's HLO passes, buffer assignment (what the memory tests read) and the numerics (no fast
+    math either way) do not depend on it."""
+    if "xla_backend_optimization_level" in flags:
+        return flags
+    return f"{flags} --xla_backend_optimization_level=0".strip()
+
+
+# Before JAX starts its backend; the commands and scripts that tests start inherit it.
+os.environ["XLA_FLAGS"] = _with_fast_compiles(os.environ.get("XLA_FLAGS", ""))
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from sfpnet_jax.cli import huge_pages_environment  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -103,7 +118,9 @@ def official_pth(request) -> pathlib.Path:
 # before the others: pytest-xdist hands out tests in collection order, so at the end of the
 # alphabet they were the last thing one worker did while the other had nothing left (the longest
 # tests first is what keeps two workers busy to the end). Order within a module is kept.
-RUN_FIRST = ("test_train.py", "test_visualize.py")
+# test_parity_train's one test (the authors' model's gradient, compiled) and test_model's
+# forwards are the longest single tests after those.
+RUN_FIRST = ("test_train.py", "test_visualize.py", "test_parity_train.py", "test_model.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -78,7 +78,8 @@ print("RESULT" + json.dumps(out))
 
 
 def _run(script: str, timeout: int = 900) -> dict:
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",      # conftest's XLA flags kept
+               XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
     res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
                          timeout=timeout, cwd=REPO)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -161,7 +161,8 @@ print("RESULT" + json.dumps(out))
 @pytest.mark.slow
 @pytest.mark.parametrize("remat", ["none", "norm"])   # norm: the dataset configs' recomputation under shard_map
 def test_two_devices_equal_one_device(cache, remat):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",      # conftest's XLA flags kept
+               XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
     code = MULTI_DEVICE_SCRIPT.format(repo=str(REPO), cache=cache, remat=remat)
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -116,7 +116,8 @@ def test_batchnorm_gradients_on_two_devices_equal_with_and_without_the_check():
     import sys
 
     repo = str(ROOT.parent)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",      # conftest's XLA flags kept
+               XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-c", BATCHNORM_SCRIPT.replace("REPO", repr(repo))], env=env,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
