@@ -225,3 +225,38 @@ def test_train_step_and_export_compile_for_tpu_v5e():
     assert step["fits"] and step["cost_flops"] > 0 and step["roofline_s"] > 0, step
     (bucket,) = res["buckets"]
     assert "error" not in bucket and bucket["fits"], bucket
+
+
+_TABLES_SCRIPT = textwrap.dedent("""\
+    import json, sys
+    import numpy as np
+    from sfpnet_jax.aot import compile as aot
+    from sfpnet_jax.data import simulate_frame
+    from sfpnet_jax.model.config import PAPER_CONFIG
+    from sfpnet_jax.sparse import device_tables, voxelize
+    from sfpnet_jax.sparse.batch import FrameVoxels, build_batch
+
+    v = voxelize(simulate_frame("spinning", seed=0).points, voxel_size=0.2)
+    host = build_batch([FrameVoxels(v.coords, v.feats)], PAPER_CONFIG.kernels_per_level())
+    caps = device_tables.TableCapacities.of_batch(host)
+    print("RESULT " + json.dumps(aot.table_builder_report(sys.argv[1], caps), default=str))
+    """)
+
+
+@pytest.mark.slow
+def test_device_table_builder_compiles_for_h100_without_loops():
+    """The device table builder (paper kernels, a 32-beam frame at 0.2 m) for an H100: its
+    binary searches unrolled (no while loops) and a few hundred kernels (363 at 30k voxels)."""
+    import json
+    import pathlib
+
+    _require("jax-cuda12-plugin", "cuda12")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_SKIP_CUDA_CONSTRAINTS_CHECK="1")
+    root = pathlib.Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", _TABLES_SCRIPT, "h100-80gb"], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=2400)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stderr[-4000:]
+    rep = json.loads(lines[-1][len("RESULT "):])
+    assert rep["platform"] == "cuda" and rep["fits"] and rep["temp_bytes"] > 0, rep
+    assert rep["loop_iterations"] == 0 and 0 < rep["kernels"] < 600, rep
