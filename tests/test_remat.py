@@ -1,6 +1,8 @@
 """Rematerialisation (``SFPNetConfig.remat``) and the conv lowering chosen by the model config:
 same training-mode loss, gradients and BatchNorm statistics as without, on a small config."""
 
+import importlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,8 +112,13 @@ def test_bad_runtime_choices_are_user_errors():
     from sfpnet_jax.sparse.ops import IMPLS
 
     from sfpnet_jax.deploy import export
+    from sfpnet_jax.sparse import lowering
 
-    assert CONV_IMPLS == IMPLS == export._IMPLS      # one list of lowering names
+    # one list of lowering names (the same object), and a module per concrete lowering
+    assert CONV_IMPLS is IMPLS is export._IMPLS is lowering.IMPLS
+    assert lowering.LOWERINGS == ("scan", "flat", "chunked", "grouped")
+    for name in lowering.LOWERINGS:
+        assert callable(importlib.import_module(f"sfpnet_jax.sparse.lowering.{name}").conv), name
     with pytest.raises(UserInputError, match="remat"):
         SFPNetConfig(remat="all")
     with pytest.raises(UserInputError, match="conv_impl"):

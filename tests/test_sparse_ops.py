@@ -8,6 +8,7 @@ import pytest
 
 from sfpnet_jax.sparse import nn as sparse_nn
 from sfpnet_jax.sparse import ops, tables
+from sfpnet_jax.sparse.lowering import scan as scan_lowering
 from sfpnet_jax.sparse.tables import KernelSpec
 
 GRID = 10
@@ -99,8 +100,8 @@ def test_wide_subm_conv_matches_dense(spec, cin, cout, tile):
 def test_chunked_offsets_match_dense(spec, cin, cout, tile, min_macs, monkeypatch):
     """Dense voxels (every cell of the grid occupied), so each kernel offset has hundreds of
     pairs: the per-offset loops run their bulk in chunks and the rest in sub-tiles."""
-    if min_macs is not None:
-        monkeypatch.setattr(ops, "_CHUNK_MIN_MACS", min_macs)
+    if min_macs is not None:         # the scan lowering's module reads it (ops re-exports it)
+        monkeypatch.setattr(scan_lowering, "_CHUNK_MIN_MACS", min_macs)
     sub = ops._sub_tile(tile, cin, cout)
     assert ops._chunk_rows(sub, cin, cout) > sub
     rng = np.random.default_rng(cin + spec.volume)

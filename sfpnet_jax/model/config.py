@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
+from sfpnet_jax.sparse.lowering import IMPLS
 from sfpnet_jax.sparse.tables import KernelSpec
 
 
@@ -22,9 +23,9 @@ REMAT_CHOICES = ("none", "norm", "block", "level")
 # stay float32 on GPUs, which would otherwise use TF32, and on TPUs, which would use one bf16
 # pass), "default" for bfloat16 compute (its inputs are bf16 anyway).
 MATMUL_PRECISIONS = ("auto", "default", "high", "highest", "bfloat16", "tensorfloat32", "float32")
-# The lowerings of sfpnet_jax.sparse.ops.IMPLS (named here so that the config imports without
-# JAX/Flax, as the deployment runtime needs; a test keeps the two equal).
-CONV_IMPLS = ("scan", "flat", "chunked", "grouped", "accelerator", "auto")
+# The sparse convolution's lowering names: the one list (sfpnet_jax.sparse.lowering.IMPLS, which
+# imports without JAX/Flax, as the deployment runtime needs; ops.IMPLS is the same tuple).
+CONV_IMPLS = IMPLS
 
 
 @dataclasses.dataclass(frozen=True)
