@@ -161,3 +161,68 @@ def test_init_opt_state_computes_a_state_that_depends_on_the_parameters():
     got = init_opt_state(constant, params)
     assert all(isinstance(x, np.ndarray) for x in jax.tree_util.tree_leaves(got))      # made on the host
     _assert_same_bits(got, jax.jit(constant.init)(params))
+
+
+def _flax_initializers(cfg) -> dict:
+    """Every parameter's own initializer as the modules declare it: ``path -> (init_fn,
+    init_args)``, recorded from ``Module.param`` while ``model.init`` is traced (shapes only)."""
+    import flax.linen as nn
+
+    from sfpnet_jax.model.sfpnet import SFPNet, dummy_batch
+
+    seen, param = {}, nn.Module.param
+
+    def record(self, name, init_fn, *init_args, **init_kwargs):
+        path = "".join(f"['{p}']" for p in (*self.path, name))
+        seen[path] = (init_fn, init_args, init_kwargs)
+        return param(self, name, init_fn, *init_args, **init_kwargs)
+
+    nn.Module.param = record
+    try:
+        jax.eval_shape(SFPNet(cfg).init, jax.random.PRNGKey(0), dummy_batch(cfg))
+    finally:
+        nn.Module.param = param
+    return seen
+
+
+def test_every_host_draw_has_the_distribution_of_its_flax_initializer():
+    """The host draw (``init_variables``, NumPy streams, no compilation) against the modules' own
+    initializers, parameter by parameter: the two use different random streams (the host one is
+    NumPy's by design: ``jax.jit(model.init)`` compiles a sampler per parameter), so the check is
+    on distributions. Each parameter's Flax initializer (as its module declares it, so a changed
+    initializer in a module fails here) is drawn with 64 other keys at the parameter's shape;
+    constant leaves (norm scale / shift) must be bit-equal, random ones must lie in the range of
+    the Flax draws and pass a two-sample Kolmogorov-Smirnov test (p > 1e-4 for each of the ~130
+    parameters; the draws are seeded, so the test is deterministic). A host bound off by a factor
+    of 1.05 fails it (checked below on the head's kernel)."""
+    from scipy import stats
+
+    inits = _flax_initializers(CFG)
+    host = _by_path(init_variables(CFG, 3)["params"])
+    assert sorted(inits) == sorted(host)                   # every parameter has its initializer
+    keys = jax.random.split(jax.random.PRNGKey(11), 64)
+    worst, random_leaves, checked_power = 1.0, 0, False
+
+    def ks_p(x, ref):
+        return stats.ks_2samp(x.ravel(), ref.ravel()).pvalue
+
+    for path, x in host.items():
+        fn, args, kwargs = inits[path]
+        ref = np.asarray(jax.vmap(lambda k: fn(k, *args, **kwargs))(keys))       # [64, *shape]
+        assert ref.shape[1:] == x.shape and ref.dtype == x.dtype, path
+        if np.all(ref == ref[:1]):                                                # a constant initializer
+            np.testing.assert_array_equal(x, ref[0], err_msg=path)
+            continue
+        random_leaves += 1
+        lo, hi = ref.min(), ref.max()
+        # slack 1e-4 of the range: the host max may pass the Flax draws' max by the gap at the
+        # end of 64 x size draws (measured: 1e-6 of the range); a 5 % wider bound is far outside
+        span = 1e-4 * (hi - lo)
+        assert lo - span <= x.min() and x.max() <= hi + span, (path, x.min(), x.max(), lo, hi)
+        p = ks_p(x, ref)
+        worst = min(worst, p)
+        assert p > 1e-4, (path, p)
+        if path == "['linear']['dense']['kernel']":
+            assert ks_p(x * 1.05, ref) < 1e-4 or (x * 1.05).max() > hi + span    # the test has power
+            checked_power = True
+    assert random_leaves > 50 and checked_power, random_leaves
