@@ -123,14 +123,26 @@ def test_cache_keeps_the_most_recently_used():
     assert jit_cache.SHARED.maxsize == jit_cache.DEFAULT_MAXSIZE
 
 
-def test_a_run_compiles_its_train_step_once(data_cache, tmp_path):
+# The padded shapes of tiny_config's 4-step run: its short read-ahead (2 batches) lets the
+# shapes grow once (measured; the data and its order are seeded).
+TINY_RUN_SHAPES = 2
+
+
+def test_a_run_compiles_its_train_step_once_per_padded_shape(data_cache, tmp_path, monkeypatch):
     """The step takes the state as its own outputs hold it: the first call's state (made on one
     device) is relabelled with the mesh's sharding, so the second call does not compile the step
-    again (it did: 30-40 s of every run's start)."""
+    again (it did: 30-40 s of every run's start). The step's loss function is traced at most once
+    per padded shape (chex.assert_max_traces fails the run at the trace after that), and the jitted
+    step holds one compilation per shape."""
+    import chex
+
+    make = step.make_loss_and_grads
+    monkeypatch.setattr(step, "make_loss_and_grads",
+                        lambda *a, **k: chex.assert_max_traces(make(*a, **k), n=TINY_RUN_SHAPES))
+    chex.clear_trace_counter()
     cfg = tiny_config(data_cache)
     jc = JitCache()
     run = loop.train_and_evaluate(cfg, tmp_path / "once", quiet=True, checkpoint=False, validate=False, steps=jc)
     (train_step,) = [v[2] for k, v in jc._entries.items() if "train_step" in str(k)]
-    # one compilation per padded shape (this config's short read-ahead lets the shapes grow once)
-    assert run.steps == 4 and run.compiled_shapes >= 1
+    assert run.steps == 4 and run.compiled_shapes == TINY_RUN_SHAPES
     assert train_step._cache_size() == run.compiled_shapes

@@ -4,6 +4,7 @@ per-frame independence, and ablation switches equal to the smaller static archit
 import dataclasses
 import functools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -57,7 +58,7 @@ def test_dataparallel_pth_loads_like_npz(official_small, official_pth):
     cfg = SFPNetConfig.from_official(parity.load_meta(official_small)["config"])
     a = convert_state_dict(read_state_dict(official_pth), cfg)
     b = convert_state_dict(read_state_dict(official_small / "state_dict.npz"), cfg)
-    jax.tree_util.tree_map(np.testing.assert_array_equal, a, b)
+    chex.assert_trees_all_equal(a, b, strict=True)          # values, dtypes and shapes
 
 
 def test_converter_is_strict(official_small):

@@ -89,6 +89,29 @@ def test_subm_conv_takes_the_kernel_spec():
         ops.subm_conv(x, w, rb, KernelSpec.cubic(5))
 
 
+
+@pytest.mark.parametrize("bad", ["kernel_len", "out_rows_shape", "rank", "float_rows"])
+def test_conv_entries_check_the_rulebook_layout(bad):
+    """The conv entry points check the rulebook's layout with chex while tracing: ``in_rows`` and
+    ``out_rows`` ``[T, tile]``, ``kernel`` ``[T]``, integers (a malformed one would otherwise be
+    gathered from silently: out-of-range rows read as zero)."""
+    from sfpnet_jax.sparse import KernelSpec, ops
+
+    x, w = jnp.ones((4, 2)), jnp.ones((27, 2, 3))
+    rows = jnp.zeros((2, 8), jnp.int32)
+    parts = dict(in_rows=rows, out_rows=rows, kernel=jnp.zeros((2,), jnp.int32))
+    parts.update({"kernel_len": dict(kernel=jnp.zeros((3,), jnp.int32)),
+                  "out_rows_shape": dict(out_rows=jnp.zeros((2, 4), jnp.int32)),
+                  "rank": dict(in_rows=rows.reshape(-1), out_rows=rows.reshape(-1)),
+                  "float_rows": dict(in_rows=rows.astype(jnp.float32))}[bad])
+    rb = ops.Rulebook(**parts)
+    for conv in (lambda: ops.subm_conv(x, w, rb, KernelSpec.cubic(3), impl="scan"),
+                 lambda: ops.sparse_conv(x, w, rb, 4, impl="flat"),
+                 lambda: jax.jit(lambda x: ops.up_conv(x, w[:8], rb, 4, impl="chunked"))(x)):
+        with pytest.raises(AssertionError):
+            conv()
+
+
 def test_batch_missing_a_model_kernel_is_a_clear_error():
     """A batch built without a focal kernel the config needs fails before any conv runs, naming
     the level and the kernel."""

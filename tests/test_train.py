@@ -7,7 +7,7 @@ import pathlib
 import subprocess
 import sys
 
-import jax
+import chex
 import numpy as np
 import pytest
 
@@ -89,7 +89,7 @@ def test_resume_continues_exactly(cache, full_run, tmp_path):
         assert a[s] == pytest.approx(b[s], rel=1e-6, abs=1e-7), s
     _, _, va = common.load_variables(workdir=str(full))
     _, _, vb = common.load_variables(workdir=str(part))
-    jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7), va, vb)
+    chex.assert_trees_all_close(va, vb, rtol=1e-5, atol=1e-7)
 
 
 def test_damaged_newest_checkpoint_resumes_from_the_older(cache, full_run, tmp_path, capfd):
@@ -114,7 +114,7 @@ def test_damaged_newest_checkpoint_resumes_from_the_older(cache, full_run, tmp_p
     assert (part / "checkpoints" / "4.damaged").is_dir()               # kept, never deleted
     _, _, va = common.load_variables(workdir=str(full_run))
     _, _, vb = common.load_variables(workdir=str(part))
-    jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7), va, vb)
+    chex.assert_trees_all_close(va, vb, rtol=1e-5, atol=1e-7)
 
 
 MULTI_DEVICE_SCRIPT = r"""

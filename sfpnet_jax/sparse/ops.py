@@ -33,6 +33,7 @@ from __future__ import annotations
 import os
 from typing import Literal
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -112,6 +113,14 @@ def _check_chunk_bytes(chunk_bytes: int | None) -> int:
 _CHUNKED = {"chunked": chunked.conv, "grouped": grouped.conv}
 
 
+def _check_rulebook(rulebook: Rulebook) -> None:
+    """The rulebook's layout (``in_rows``, ``out_rows`` ``[T, tile]``, ``kernel`` ``[T]``, all
+    integers), checked with chex while tracing (Python only: nothing is added to the program)."""
+    chex.assert_rank(rulebook.in_rows, 2)
+    chex.assert_equal_shape([rulebook.in_rows, rulebook.out_rows])
+    chex.assert_shape(rulebook.kernel, rulebook.in_rows.shape[:1])
+    chex.assert_type([rulebook.in_rows, rulebook.out_rows, rulebook.kernel], int)
+
 
 def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: int,
                 *, impl: Impl = "auto", chunk_bytes: int | None = None) -> jax.Array:
@@ -124,6 +133,7 @@ def sparse_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, num_out: in
     if x.ndim != 2 or weight.ndim != 3 or weight.shape[1] != x.shape[1]:
         raise ValueError(f"sparse_conv: x {x.shape} and weight {weight.shape} do not agree "
                          "(expected x [N, C], weight [K, C, D])")
+    _check_rulebook(rulebook)
     kind = resolve_impl(impl)
     chunk_bytes = _check_chunk_bytes(chunk_bytes)
     if rulebook.in_rows.shape[0] == 0:
@@ -151,6 +161,7 @@ def subm_conv(x: jax.Array, weight: jax.Array, rulebook: Rulebook, spec: KernelS
     if weight.shape[0] != spec.volume:
         raise ValueError(f"subm_conv: weight {weight.shape} has {weight.shape[0]} taps, kernel "
                          f"{spec.name} has {spec.volume}")
+    _check_rulebook(rulebook)
     center = spec.center
     kind = resolve_impl(impl)
     chunk_bytes = _check_chunk_bytes(chunk_bytes)
