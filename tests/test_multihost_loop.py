@@ -73,16 +73,17 @@ def loop_config(cache: str):
 SEED = 0
 
 # One process vs two. Measured as one process on one vs two CPU devices (the same sharded
-# programs; XLA_FLAGS=--xla_force_host_platform_device_count=2), this config, model seeds 0 / 1:
-# * the worst tensor, relative L2: 0.027 / 0.105, always a LayerNorm or BatchNorm bias (norm
-#   ~0.016, started at zero, so its value is a few Adam steps, and a step of either sign on a
-#   rounding-level gradient is a large part of it; its largest element differs by 3e-4 / 1.2e-3,
-#   under half of one step at lr 3e-3);
-# * the logged losses, relative: 1.1e-5 / 9.6e-5; the validation mIoU (2 % after 4 steps):
-#   1.5e-4 / 5.2e-5 absolute.
+# programs; XLA_FLAGS=--xla_force_host_platform_device_count=2; at seed 0 the two-process run of
+# this test gave the same numbers), this config, model seeds 0 / 1 / 2:
+# * the worst tensor, relative L2: 0.027 / 0.105 / 0.118, always a LayerNorm or BatchNorm bias
+#   (norm ~0.015, started at zero, so its value is a few Adam steps, and a step of either sign on
+#   a rounding-level gradient is a large part of it; its largest element differs by 3e-4 /
+#   1.2e-3 / 1.7e-3, under one step at lr 3e-3);
+# * the logged losses, relative: 1.1e-5 / 9.6e-5 / 2.0e-5; the validation mIoU (1.5-2.3 % after
+#   4 steps), absolute: 1.5e-4 / 5.2e-5 / 2.2e-6.
 # The bounds are 3x the largest of these; and no element may differ by more than AdamW can move
 # it in the run (adam_max_move, twice).
-ONE_VS_TWO = dict(tensor_rel_l2=0.32, loss_rel=3e-4, miou_abs=5e-4)
+ONE_VS_TWO = dict(tensor_rel_l2=0.36, loss_rel=3e-4, miou_abs=5e-4)
 
 
 def adam_max_move(cfg) -> float:
@@ -207,7 +208,7 @@ def test_two_processes_killed_and_rerun_equal_one_process(tmp_path):
     # other shapes), and AdamW (eps 1e-8, as every run) turns gradients that are at rounding
     # level into steps of up to lr of either sign, so the runs differ by more than rounding, but
     # by a spread that is measured, not a knife edge: see ONE_VS_TWO for the measurement and the
-    # bounds (each a margin over the largest difference measured over three model seeds).
+    # bounds (each 3x the largest difference measured over three model seeds).
     assert rerun["miou"] == pytest.approx(one["miou"], abs=ONE_VS_TWO["miou_abs"])
     a, b = np.load(tmp_path / "rerun0.json.npz"), np.load(tmp_path / "one0.json.npz")
     assert sorted(a.files) == sorted(b.files)
