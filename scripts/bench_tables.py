@@ -208,4 +208,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from sfpnet_jax.cli import run
+
+    sys.exit(run(main))

@@ -143,4 +143,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from sfpnet_jax.cli import run
+
+    sys.exit(run(main))

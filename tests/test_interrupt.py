@@ -109,6 +109,7 @@ def full_run(tmp_path_factory):
 
 
 @pytest.mark.slow      # a training command in a subprocess (~60 s); CI runs it with the slow tests
+@pytest.mark.slow      # uses full_run (a whole training run); CI runs it with the slow tests
 def test_normal_exit_leaves_no_shared_memory(full_run, tmp_path):
     """A short run with worker processes (training and validation) exits with nothing left to
     Python's resource tracker, and its checkpoint restores. It is tests/test_train.py's run
@@ -155,7 +156,12 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
     """A parent killed with SIGKILL (it can stop nothing) leaves no worker running on."""
     script = tmp_path / "orphan.py"
     script.write_text(ORPHAN_SCRIPT.format(repo=str(REPO), cache=str(tmp_path / "cache")))
-    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    # XLA's default LLVM level (2), which users run with: under the suite's -O0 (conftest, which
+    # the script imports through tests.test_train and which keeps a level already set) the
+    # orphaned workers outlived their parent past the deadline every time, at level 2 never
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "").replace(
+        "--xla_backend_optimization_level=0", "--xla_backend_optimization_level=2"))
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env)
     try:
         line = p.stdout.readline()
         assert line.startswith("WORKERS"), line

@@ -128,6 +128,7 @@ def test_cache_keeps_the_most_recently_used():
 TINY_RUN_SHAPES = 2
 
 
+@pytest.mark.slow      # a whole training run (~35 s cold); fast: the evaluator's compile-once test
 def test_a_run_compiles_its_train_step_once_per_padded_shape(data_cache, tmp_path, monkeypatch):
     """The step takes the state as its own outputs hold it: the first call's state (made on one
     device) is relabelled with the mesh's sharding, so the second call does not compile the step

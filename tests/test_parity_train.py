@@ -18,6 +18,7 @@ def step_fixture(official_small):
     return parity.train_step_outputs(official_small), parity.load_train_step(official_small), official_small
 
 
+@pytest.mark.slow      # the authors' model's gradient (~45 s cold); fast: inference parity (test_model)
 def test_train_step_matches_official(step_fixture):
     ours, ref, fixture = step_fixture
     checks = parity.compare_train_step(ours, ref)
@@ -44,6 +45,7 @@ def test_train_step_matches_official(step_fixture):
     ("grad.unet.focalblk.mlp.fc2.bias", 1e-5),                  # zero gradient: absolute floor
     ("stats.unet.blocks.block0.conv_branch.0.running_var", 1 + 1e-3),
 ])
+@pytest.mark.slow      # the authors' model's gradient (~45 s cold); fast: inference parity (test_model)
 def test_train_step_check_catches_a_perturbation(step_fixture, key, scale):
     """The rule fails a 1e-3 relative change of one tensor, and an absolute 1e-5 (L2) change of a
     zero-up-to-rounding gradient."""
@@ -59,6 +61,7 @@ def test_train_step_check_catches_a_perturbation(step_fixture, key, scale):
     assert failed == [key]
 
 
+@pytest.mark.slow      # the authors' model's gradient (~45 s cold); fast: inference parity (test_model)
 def test_train_step_check_reports_missing_tensors(step_fixture):
     ours, ref, _ = step_fixture
     key = "grad.linear.weight"

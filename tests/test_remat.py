@@ -79,6 +79,7 @@ def _saved_activation_bytes(cfg, batch, variables) -> int:
                                   batch, Switches.full(cfg.focal_level))[0]
 
 
+@pytest.mark.slow      # ~25 s cold; fast: the remat config and lowering selection tests
 def test_norm_remat_recomputes_only_normalisations_and_activations(setup):
     """``remat="norm"``: the normalisation/activation outputs that feed a convolution or a
     linear layer are recomputed in the backward pass instead of kept; the loss is

@@ -76,6 +76,7 @@ def full_run(cache, tmp_path_factory):
     return shared_dir(tmp_path_factory, "full_run", lambda p: build_full_run(cache, p))
 
 
+@pytest.mark.slow      # uses full_run (a whole training run, ~90 s cold on 2 cores); CI runs it with the slow tests
 def test_resume_continues_exactly(cache, full_run, tmp_path):
     cfg = tiny_config(cache)
     full = full_run
@@ -92,6 +93,7 @@ def test_resume_continues_exactly(cache, full_run, tmp_path):
     chex.assert_trees_all_close(va, vb, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow      # uses full_run (a whole training run, ~90 s cold on 2 cores); CI runs it with the slow tests
 def test_damaged_newest_checkpoint_resumes_from_the_older(cache, full_run, tmp_path, capfd):
     import os
 
@@ -273,6 +275,7 @@ def test_evaluate_with_tta_probabilities(cache):
     assert 0.0 <= res["oa"] <= 1.0 and res["confusion"].sum() == (ds[0].labels != 255).sum()
 
 
+@pytest.mark.slow      # uses full_run (a whole training run, ~90 s cold on 2 cores); CI runs it with the slow tests
 def test_predict_writes_native_labels(full_run, tmp_path):
     from experiments import predict
 
@@ -289,6 +292,7 @@ def test_predict_writes_native_labels(full_run, tmp_path):
     assert (back != 255).all()
 
 
+@pytest.mark.slow      # uses full_run (a whole training run, ~90 s cold on 2 cores); CI runs it with the slow tests
 def test_evaluate_command_writes_json(full_run, tmp_path):
     from experiments import evaluate
 
