@@ -247,14 +247,7 @@ def build_batch(
         level_coords = next_coords
 
     cap0 = levels[0].capacity
-    feats_p = np.zeros((cap0, feats.shape[1]), np.float32)
-    feats_p[:n0] = feats
-    xyz_p = np.zeros((cap0, 3), np.float32)
-    xyz_p[:n0] = xyz
-    labels_p = None
-    if labels is not None:
-        labels_p = np.full(cap0, ignore_label, np.int32)
-        labels_p[:n0] = labels
+    feats_p, xyz_p, labels_p = pad_voxels(feats, xyz, labels, cap0, ignore_label)
 
     point_voxel = point_labels = point_sample = None
     if with_points:
@@ -289,6 +282,22 @@ def _point_rows(frames: Sequence[FrameVoxels], voxels_per_frame: Sequence[int]):
             pl.append(lab)
     labels = np.concatenate(pl) if len(pl) == len(frames) else None
     return (np.concatenate(pv), np.concatenate(ps)), labels
+
+
+def pad_voxels(feats: np.ndarray, xyz: np.ndarray, labels: np.ndarray | None, capacity: int,
+               ignore_label: int):
+    """Level-0 arrays padded to ``capacity`` rows: ``(feats, xyz, labels)``; padding rows are
+    zero (features, positions) and ``ignore_label`` (labels, None stays None)."""
+    n = feats.shape[0]
+    feats_p = np.zeros((capacity, feats.shape[1]), np.float32)
+    feats_p[:n] = feats
+    xyz_p = np.zeros((capacity, 3), np.float32)
+    xyz_p[:n] = xyz
+    labels_p = None
+    if labels is not None:
+        labels_p = np.full(capacity, ignore_label, np.int32)
+        labels_p[:n] = labels
+    return feats_p, xyz_p, labels_p
 
 
 def pad_points(rows: np.ndarray, frame: np.ndarray, labels: np.ndarray | None, capacity: int,

@@ -571,7 +571,7 @@ def build_batch_on_device(coords: np.ndarray, feats: np.ndarray, xyz: np.ndarray
                           capacities: TableCapacities | None = None, where: str = "batch"):
     """The device path of :func:`~sfpnet_jax.sparse.batch.build_batch` (which validates the
     frames and calls this): ``coords`` [V, 4] (frame, c0, c1, c2) of all frames, unsorted."""
-    from sfpnet_jax.sparse.batch import pad_points
+    from sfpnet_jax.sparse.batch import pad_points, pad_voxels
 
     n0 = coords.shape[0]
     if capacities is None:
@@ -590,14 +590,7 @@ def build_batch_on_device(coords: np.ndarray, feats: np.ndarray, xyz: np.ndarray
     if n0 > cap0:
         raise CapacityError(f"{where}: {n0} voxels, level-0 capacity {cap0}")
     pc, pvalid = _padded_voxels(coords, cap0)
-    pf = np.zeros((cap0, feats.shape[1]), np.float32)
-    pf[:n0] = feats
-    px = np.zeros((cap0, 3), np.float32)
-    px[:n0] = xyz
-    pl = None
-    if labels is not None:
-        pl = np.full(cap0, ignore_label, np.int32)
-        pl[:n0] = labels
+    pf, px, pl = pad_voxels(feats, xyz, labels, cap0, ignore_label)
     prow = plab = psample = None
     if point_rows is not None:
         rows, frame = point_rows
