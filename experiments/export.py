@@ -5,7 +5,7 @@ without the model code; ``--precompile`` (default) adds this machine's compiled 
     python -m experiments.export --workdir=W | --checkpoint=DIR | --official=FILE.pth
            [--dataset=NAME --data_root=DIR] --out=DIR [--format=jax[,onnx]] [--capacities=N1,N2]
            [--scan_split=train --scan_frames=64] [--platforms=cpu,cuda]
-           [--bucket_ratios=FILE.json|EXPORT_DIR|'{"voxels": [...], ...}'] [--tables=host|device]
+           [--bucket_ratios=FILE.json|EXPORT_DIR|'{"voxels": [...], ...}'] [--tables=host|device|points]
 
 The buckets are sized from a scan of ``--scan_frames`` frames of ``--scan_split`` (see
 docs/deploy.md, "The bucket rule"); ``--capacities`` gives the level-0 voxel capacities
@@ -57,10 +57,11 @@ def define_flags(fv: flags.FlagValues) -> None:
                         "meta.json (its largest bucket's ratios)", flag_values=fv)
     flags.DEFINE_string("conv_impl", None, "conv lowering for every platform (default: scan on "
                         "CPU, flat on CUDA)", flag_values=fv)
-    flags.DEFINE_enum("tables", "host", ["host", "device"], "where the neighbour tables are built: "
-                      "host (the runtime builds them in NumPy and passes them in) or device (inside "
-                      "each program, from padded voxels: the runtime only voxelizes; for GPUs, "
-                      "docs/deploy.md)", flag_values=fv)
+    flags.DEFINE_enum("tables", "host", ["host", "device", "points"], "where the neighbour tables "
+                      "are built: host (the runtime builds them in NumPy and passes them in), device "
+                      "(inside each program, from padded voxels: the runtime only voxelizes) or points "
+                      "(inside each program, which voxelizes the padded raw points too: the runtime "
+                      "only pads; for GPUs, docs/deploy.md)", flag_values=fv)
 
 
 def _capacities(values) -> list[int]:

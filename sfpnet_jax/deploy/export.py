@@ -58,6 +58,28 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "META_FILE", "WEIGHTS_FILE", "layout_of",
            "input_specs"]
 
 
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """The voxel grid an export from points voxelizes on (``meta.json``'s ``voxel_size`` and
+    ``point_range``: the host voxelizer's arguments)."""
+
+    voxel_size: float
+    point_range: tuple[float, ...] | None = None
+
+
+def output_names(tables: str) -> list[str]:
+    """The program's outputs, by name (ONNX graphs)."""
+    return ["voxel_logits", "point_labels"] + {"host": [], "device": ["needs"],
+                                               "points": ["needs", "point_voxel"]}[tables]
+
+
+def output_specs(tables: str) -> list[str]:
+    """The program's outputs with shapes and dtypes (``meta.json``)."""
+    return ["voxel_logits [V0, K] float32", "point_labels [P] int32"] + {
+        "host": [], "device": ["needs [L + R + 2] int32"],
+        "points": ["needs [L + R + 2] int32", "point_voxel [P] int32"]}[tables]
+
+
 def layout_of(cfg: SFPNetConfig, tile: int) -> Layout:
     """The input layout of ``cfg``'s exported program."""
     return Layout(kernels=tuple(tuple(sorted(k)) for k in cfg.kernels_per_level()), tile=int(tile),
@@ -129,9 +151,8 @@ def weights_of(variables: Mapping[str, Any]) -> tuple[list[str], list[np.ndarray
     return names, [np.asarray(x) for _, x in leaves], treedef
 
 
-def _apply_fn(cfg: SFPNetConfig, layout: Layout, bucket: Bucket, tables: str = "host"):
-    """``(variables, *inputs) -> (voxel logits, point labels[, needs])``: eval-mode inference
-    (``tables="device"``: the tables are built inside, :func:`_device_batch`)."""
+def _eval_outputs(cfg: SFPNetConfig):
+    """``(variables, batch) -> (voxel logits, point labels)``: eval-mode inference."""
     model = SFPNet(cfg)
     switches = Switches.full(cfg.focal_level)
 
@@ -141,6 +162,54 @@ def _apply_fn(cfg: SFPNetConfig, layout: Layout, bucket: Bucket, tables: str = "
         # as the evaluator: padding points index the row past the end (probability 0)
         point_probs = jnp.take(probs, batch.point_voxel, axis=0, mode="fill", fill_value=0.0)
         return logits, jnp.argmax(point_probs, -1).astype(jnp.int32)
+
+    return outputs
+
+
+def _join_voxelizer(vox_model, model, vox_names: Sequence[str]):
+    """One ONNX model from points: ``vox_model`` (a float64 graph, proto) in front of
+    ``model`` (onnx_ir, which takes ``vox_names``). The voxelizer's float input becomes float32
+    (a Cast to float64 inside, exact) and its float outputs are cast to float32 (the rounding
+    the jax program's voxelizer ends with)."""
+    import onnx  # noqa: PLC0415
+    import onnx_ir as ir  # noqa: PLC0415
+
+    g = vox_model.graph
+    f32, f64 = onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE
+    casts = []
+    for v in g.input:
+        if v.type.tensor_type.elem_type == f64:
+            wide = f"{v.name}__f64"
+            for node in g.node:
+                node.input[:] = [wide if x == v.name else x for x in node.input]
+            casts.append(onnx.helper.make_node("Cast", [v.name], [wide], to=f64))
+            v.type.tensor_type.elem_type = f32
+    tail = []
+    for v in g.output:
+        if v.type.tensor_type.elem_type == f64:
+            wide = f"{v.name}__f64"
+            for node in g.node:
+                node.output[:] = [wide if x == v.name else x for x in node.output]
+                node.input[:] = [wide if x == v.name else x for x in node.input]
+            tail.append(onnx.helper.make_node("Cast", [wide], [v.name], to=f32))
+            v.type.tensor_type.elem_type = f32
+    nodes = casts + list(g.node) + tail
+    del g.node[:]
+    g.node.extend(nodes)
+    # its intermediate values renamed apart from the main graph's (jax2onnx names both alike)
+    vox_model = onnx.compose.add_prefix(vox_model, "voxelize__", rename_inputs=False,
+                                        rename_outputs=False)
+    main = ir.serde.serialize_model(model)
+    joined = onnx.compose.merge_models(vox_model, main, io_map=[(n, n) for n in vox_names])
+    return ir.serde.deserialize_model(joined)
+
+
+def _apply_fn(cfg: SFPNetConfig, layout: Layout, bucket: Bucket, tables: str = "host",
+              grid: "Grid | None" = None):
+    """``(variables, *inputs) -> (voxel logits, point labels[, needs[, point_voxel]])``:
+    eval-mode inference (``tables="device"``: the tables are built inside,
+    :func:`_device_batch`; ``"points"``: the points are voxelized inside too, on ``grid``)."""
+    outputs = _eval_outputs(cfg)
 
     if tables == "device":
         def infer_device(variables, *inputs):
@@ -152,10 +221,61 @@ def _apply_fn(cfg: SFPNetConfig, layout: Layout, bucket: Bucket, tables: str = "
 
         return infer_device
 
+    if tables == "points":
+        voxelize_part = _voxelize_part(bucket, grid)
+        tables_part = _from_voxels_part(layout, bucket, outputs)
+
+        def infer_points(variables, points, num_points):
+            return tables_part(variables, *voxelize_part(points, num_points))
+
+        return infer_points
+
     def infer(variables, *inputs):
         return outputs(variables, batch_from_inputs(layout, bucket, inputs))
 
     return infer
+
+
+VOXELIZED = ("coords", "num_voxels", "feats", "xyz", "point_voxel", "frame_voxels", "in_range")
+"""The outputs of an export from points' first part (:func:`_voxelize_part`): the inputs of
+the device-tables program, the frame's own voxel count and the range flag."""
+
+
+def _voxelize_part(bucket: Bucket, grid: "Grid | None"):
+    """``(points, num_points) -> VOXELIZED``: the device voxelizer at ``bucket``'s level-0
+    capacity (float64 inside: :mod:`sfpnet_jax.sparse.device_voxelize`)."""
+    if grid is None:
+        raise UserInputError("an export from points needs the voxel grid (voxel_size, point_range)")
+
+    def voxelize_part(points, num_points):
+        from sfpnet_jax.sparse.device_voxelize import voxelize_on_device  # noqa: PLC0415
+
+        cap0 = bucket.voxels[0]
+        vox = voxelize_on_device(points, num_points, capacity=cap0, voxel_size=grid.voxel_size,
+                                 point_range=grid.point_range)
+        return (vox.coords, jnp.minimum(vox.num_voxels, cap0), vox.feats, vox.xyz, vox.inverse,
+                vox.num_voxels, vox.in_range.astype(jnp.int32))
+
+    return voxelize_part
+
+
+def _from_voxels_part(layout: Layout, bucket: Bucket, outputs):
+    """``(variables, *VOXELIZED) -> (logits, labels, needs, point_voxel)``: the device-tables
+    inference of the voxelized frame, ``needs`` with the frame's own level-0 count (the tables
+    saw at most the capacity) and the voxelizer's range flag in the extent flag."""
+    extent = layout.num_levels + len(layout.rulebook_names())
+
+    def tables_part(variables, coords, num_voxels, feats, xyz, point_voxel, frame_voxels, in_range):
+        batch, needs, order = _device_batch(layout, bucket, (coords, num_voxels, feats, xyz, point_voxel))
+        logits, labels = outputs(variables, batch)
+        logits = jnp.zeros_like(logits).at[order].set(logits, unique_indices=True)
+        needs = needs.at[0].set(frame_voxels)
+        needs = needs.at[extent].set(needs[extent] * in_range)
+        # a value of its own (+ 0), not the input itself: an ONNX graph cannot give one value
+        # both an input's and an output's name
+        return logits, labels, needs, point_voxel + jnp.int32(0)
+
+    return tables_part
 
 
 def _device_batch(layout: Layout, bucket: Bucket, inputs: Sequence):
@@ -187,10 +307,11 @@ def inference_fn(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout
 
 
 def weighted_inference_fn(cfg: SFPNetConfig, treedef: Any, layout: Layout, bucket: Bucket,
-                          tables: str = "host") -> Callable[..., tuple[jax.Array, ...]]:
+                          tables: str = "host", grid: "Grid | None" = None
+                          ) -> Callable[..., tuple[jax.Array, ...]]:
     """Eval-mode inference with the weights as leading arguments (the exported form):
     ``(*weights, *inputs)``, ``weights`` the leaves of :func:`weights_of` (``treedef``)."""
-    apply = _apply_fn(cfg, layout, bucket, tables)
+    apply = _apply_fn(cfg, layout, bucket, tables, grid)
     n = treedef.num_leaves
 
     def infer(*args):
@@ -207,6 +328,8 @@ def input_specs(layout: Layout, bucket: Bucket, tables: str = "host") -> list[ja
         return [jax.ShapeDtypeStruct((cap0, 3), i32), jax.ShapeDtypeStruct((), i32),
                 jax.ShapeDtypeStruct((cap0, layout.input_c), f32), jax.ShapeDtypeStruct((cap0, 3), f32),
                 jax.ShapeDtypeStruct((bucket.points,), i32)]
+    if tables == "points":
+        return [jax.ShapeDtypeStruct((bucket.points, layout.input_c), f32), jax.ShapeDtypeStruct((), i32)]
     specs = [jax.ShapeDtypeStruct((bucket.voxels[0], layout.input_c), f32),
              jax.ShapeDtypeStruct((bucket.voxels[0], 3), f32),
              jax.ShapeDtypeStruct((layout.num_levels,), i32)]
@@ -222,9 +345,9 @@ program on the 2-core CPU, docs/deploy.md), ``flat`` (no loops) on CUDA."""
 
 
 def _program(cfg, treedef, layout, bucket, platforms: Sequence[str], impls: Mapping[str, str],
-             tables: str = "host"):
+             tables: str = "host", grid: "Grid | None" = None):
     def branch(p: str):
-        fn = weighted_inference_fn(with_conv_impl(cfg, impls[p]), treedef, layout, bucket, tables)
+        fn = weighted_inference_fn(with_conv_impl(cfg, impls[p]), treedef, layout, bucket, tables, grid)
 
         def run(*inputs):
             with conv_impl(impls[p]):          # tracing happens inside this call
@@ -240,7 +363,7 @@ def _program(cfg, treedef, layout, bucket, platforms: Sequence[str], impls: Mapp
 def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
                   *, platforms: Sequence[str] = ("cpu", "cuda"),
                   impl: str | Mapping[str, str] | None = None,
-                  tables: str = "host") -> tuple[bytes, tuple[str, ...]]:
+                  tables: str = "host", grid: "Grid | None" = None) -> tuple[bytes, tuple[str, ...]]:
     """``(serialized jax.export program, platforms it holds)`` for one bucket; the program
     takes the weights (:func:`weights_of` of ``variables``: only their shapes and dtypes are
     used) as its leading arguments.
@@ -251,8 +374,9 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
     platform whose lowering fails is an :class:`ExportError` naming it and the cause (never a
     program silently without it); ask for ``platforms=("cpu",)`` for a CPU-only program.
 
-    ``tables``: ``host`` (the program takes the rulebooks) or ``device`` (it takes padded voxels
-    and builds them: :mod:`sfpnet_jax.deploy.host`)."""
+    ``tables``: ``host`` (the program takes the rulebooks), ``device`` (it takes padded voxels
+    and builds them) or ``points`` (it takes padded raw points and voxelizes them on ``grid``
+    first): :mod:`sfpnet_jax.deploy.host`."""
     if tables not in TABLES:
         raise UserInputError(f"tables must be one of {', '.join(TABLES)}, got {tables!r}")
     platforms = tuple(str(p).lower() for p in platforms)
@@ -267,7 +391,7 @@ def export_bucket(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layou
     specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in arrays] + input_specs(layout, bucket, tables)
 
     def lower(plats: tuple[str, ...]):
-        return jax.export.export(_program(cfg, treedef, layout, bucket, plats, impls, tables),
+        return jax.export.export(_program(cfg, treedef, layout, bucket, plats, impls, tables, grid),
                                  platforms=plats)(*specs)
 
     try:
@@ -389,7 +513,8 @@ ONNX_DATA_SUFFIX = ".data"
 
 def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout, bucket: Bucket,
                 path: str | pathlib.Path, *, impl: str = "flat",
-                external_threshold: int = ONNX_EXTERNAL_THRESHOLD, tables: str = "host") -> dict:
+                external_threshold: int = ONNX_EXTERNAL_THRESHOLD, tables: str = "host",
+                grid: "Grid | None" = None) -> dict:
     """Write the same inference as an ONNX model (jax2onnx; ``flat`` lowering: no loops) to
     ``path``, its initializers of ``external_threshold`` bytes or more (the weights) to
     ``path + ".data"`` (ONNX external data: no model size meets protobuf's 2 GiB cap); returns
@@ -426,7 +551,29 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
     try:
         from sfpnet_jax.sparse import device_tables  # noqa: PLC0415
 
-        fn = weighted_inference_fn(with_conv_impl(cfg, impl), treedef, layout, bucket, tables)
+        in_names = w_names + onnx_input_names(layout, tables)
+        if tables == "points":
+            # two graphs joined: jax2onnx converts a program in float32 or in float64, not one
+            # that mixes them, and the voxel grid is float64 (sparse.device_voxelize)
+            point_specs = specs[len(arrays):]
+            vox_fn = _voxelize_part(bucket, grid)
+            vox_closed = jax.make_jaxpr(vox_fn)(*point_specs)
+            vox_names = [f"voxelized_{n}" for n in VOXELIZED]
+            vox_model = jax2onnx.to_onnx(
+                lambda *xs: tuple(eval_jaxpr(vox_closed.jaxpr, vox_closed.consts, *xs)), point_specs,
+                model_name="sfpnet_voxelize", return_mode="proto", enable_double_precision=True,
+                input_names=onnx_input_names(layout, tables), output_names=vox_names)
+            apply = _from_voxels_part(layout, bucket, _eval_outputs(with_conv_impl(cfg, impl)))
+            n = treedef.num_leaves
+
+            def fn(*args):
+                return apply(jax.tree_util.tree_unflatten(treedef, args[:n]), *args[n:])
+
+            specs = specs[:len(arrays)] + [jax.ShapeDtypeStruct(o.shape, o.dtype)
+                                           for o in vox_closed.out_avals]
+            in_names = w_names + vox_names
+        else:
+            fn = weighted_inference_fn(with_conv_impl(cfg, impl), treedef, layout, bucket, tables, grid)
         # one form of the tables' binary searches (jax2onnx has no platform_index): the loop
         with conv_impl(impl), device_tables.search_form("loop"):
             closed = jax.make_jaxpr(fn)(*specs)
@@ -435,9 +582,7 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
             return tuple(eval_jaxpr(closed.jaxpr, closed.consts, *xs))
 
         model = jax2onnx.to_onnx(replay, specs, model_name="sfpnet", return_mode="ir",
-                                 input_names=w_names + onnx_input_names(layout, tables),
-                                 output_names=["voxel_logits", "point_labels"]
-                                 + (["needs"] if tables == "device" else []))
+                                 input_names=in_names, output_names=output_names(tables))
         by_name = dict(zip(w_names, arrays))
         graph = model.graph
         for v in [v for v in graph.inputs if v.name in by_name]:
@@ -447,6 +592,8 @@ def export_onnx(cfg: SFPNetConfig, variables: Mapping[str, Any], layout: Layout,
         before = initializer_stats(model)
         filled = constants_as_ops(model, keep=set(w_names))
         after = initializer_stats(model)
+        if tables == "points":
+            model = _join_voxelizer(vox_model, model, vox_names)
         ir.save(model, path, external_data=data.name, size_threshold_bytes=external_threshold)
         onnx.checker.check_model(str(path))
     except Exception as e:  # noqa: BLE001  (jax2onnx / onnx / protobuf errors)
@@ -622,16 +769,18 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
                "shapes": [list(a.shape) for a in arrays], "dtypes": [str(a.dtype) for a in arrays]}
     log(f"wrote {len(arrays)} weight arrays -> {out / WEIGHTS_FILE} ({weights['bytes'] / 2**20:.1f} MiB)")
     entries = []
+    grid = Grid(float(voxel_size), tuple(float(x) for x in point_range) if point_range else None)
     for i, b in enumerate(buckets):
         data, plats = export_bucket(cfg, variables, layout, b, platforms=platforms, impl=impl,
-                                    tables=tables)
+                                    tables=tables, grid=grid)
         name = f"bucket_{i}.jaxexport"
         (work / name).write_bytes(data)
         entries.append({**b.to_json(), "file": name, "platforms": list(plats), "bytes": len(data),
                         "sha256": hashlib.sha256(data).hexdigest()})
         if "onnx" in formats:
             t0 = time.perf_counter()
-            o = export_onnx(cfg, variables, layout, b, work / f"bucket_{i}.onnx", tables=tables)
+            o = export_onnx(cfg, variables, layout, b, work / f"bucket_{i}.onnx", tables=tables,
+                            grid=grid)
             entries[-1].update(onnx_file=o["file"], onnx_bytes=o["bytes"],
                                onnx_sha256=file_sha256(work / o["file"]))
             if o["data_file"]:
@@ -663,8 +812,7 @@ def _write_export(work: pathlib.Path, out: pathlib.Path, cfg: SFPNetConfig,
                         "dimensions; one that fits none is an error (never truncated)",
                         "scan": scan_note, "scanned_frames": len(scanned),
                         "scanned_level0_voxels": scan_stats},
-        "outputs": ["voxel_logits [V0, K] float32", "point_labels [P] int32"] + (
-            ["needs [L + R + 2] int32"] if tables == "device" else []),
+        "outputs": output_specs(tables),
         "model_config": dict(model_config or dataclasses.asdict(cfg)),
         "source": source, "versions": _versions(),
     }

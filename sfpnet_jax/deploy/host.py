@@ -22,6 +22,13 @@ voxelizer's order), ``num_voxels []`` int32, ``feats [V0, F]``, ``xyz [V0, 3]`` 
 ``needs`` int32 (:func:`needs_overflow`: what the frame needed of each capacity; a frame that
 overflowed its bucket is run again in a larger one).
 
+An export **from points** (``tables="points"``) voxelizes inside its program as well
+(:mod:`sfpnet_jax.sparse.device_voxelize`): the host only checks and pads the raw points
+(:func:`prepare_raw`, :func:`pack_points`). Its inputs are ``points [P_cap, 3 + F]`` float32
+and ``num_points []`` int32; it returns ``voxel_logits`` (the voxelizer's sorted order),
+``point_labels``, ``needs`` (its first count the frame's level-0 voxels) and ``point_voxel
+[P_cap]`` (each point's voxel row: what per-point probabilities need).
+
 Rulebook padding follows :mod:`sfpnet_jax.sparse.capacity` (sentinel rows ``capacity + p``
 for padding pairs at tile position ``p``, padding tiles of sentinels only), so a bucket's
 arrays are what :func:`~sfpnet_jax.sparse.batch.build_batch` would give with those capacities.
@@ -40,13 +47,18 @@ from sfpnet_jax.sparse import tables
 from sfpnet_jax.sparse.tables import KernelSpec
 from sfpnet_jax.sparse.voxelize import voxelize
 
-__all__ = ["Layout", "Bucket", "Prepared", "PreparedVoxels", "BucketError", "BucketRatios", "TABLES",
-           "prepare", "prepare_voxels", "prepare_points", "pack", "pack_voxels", "choose_bucket",
+__all__ = ["Layout", "Bucket", "Prepared", "PreparedVoxels", "PreparedPoints", "BucketError",
+           "BucketRatios", "TABLES", "DEVICE_TABLES", "prepare", "prepare_voxels", "prepare_points", "prepare_raw",
+           "pack", "pack_voxels", "pack_points", "choose_bucket",
            "input_names", "buckets_from_ratios", "needs_overflow"]
 
-TABLES = ("host", "device")
-"""Where an export's neighbour tables are built: ``host`` (NumPy, inputs of the program) or
-``device`` (inside the program, from padded voxels)."""
+TABLES = ("host", "device", "points")
+"""Where an export's neighbour tables are built, and so what its program takes: ``host``
+(NumPy; the tables are inputs of the program), ``device`` (inside the program, from padded
+voxels) or ``points`` (inside the program, from padded raw points it voxelizes itself)."""
+
+DEVICE_TABLES = ("device", "points")
+"""The forms whose program builds its tables (and reports ``needs``)."""
 
 
 class BucketError(UserInputError):
@@ -94,6 +106,8 @@ def input_names(layout: Layout, tables: str = "host") -> list[str]:
     """The names of the program's positional inputs (for ONNX graphs and error messages)."""
     if tables == "device":
         return ["coords", "num_voxels", "feats", "xyz", "point_voxel"]
+    if tables == "points":
+        return ["points", "num_points"]
     names = ["feats", "xyz", "counts"]
     for rb in layout.rulebook_names():
         names += [f"{rb}/in_rows", f"{rb}/out_rows", f"{rb}/kernel"]
@@ -308,6 +322,37 @@ def pack_voxels(prep: PreparedVoxels, bucket: Bucket) -> list[np.ndarray]:
     pv = np.full(bucket.points, cap0, np.int32)
     pv[:prep.num_points] = prep.inverse
     return [coords, np.asarray(n, np.int32), feats, xyz, pv]
+
+
+@dataclasses.dataclass
+class PreparedPoints:
+    """One checked frame for an export from points (the program voxelizes it)."""
+
+    name: str
+    points: np.ndarray      # [P, 3 + F] float32
+
+    @property
+    def num_points(self) -> int:
+        return int(self.points.shape[0])
+
+
+def prepare_raw(points: np.ndarray, layout: Layout, *, where: str = "frame") -> PreparedPoints:
+    """Check ``points [P, input_c]`` (shape, dtype, finite values: the errors of
+    :func:`prepare`) and round them to float32, the program's input type."""
+    points = _check_frame(points, layout.input_c, where)
+    return PreparedPoints(name=where, points=np.asarray(points, np.float32))
+
+
+def pack_points(prep: PreparedPoints, bucket: Bucket) -> list[np.ndarray]:
+    """The inputs of an export from points for ``prep`` padded to ``bucket``: ``points
+    [P_cap, C]`` (zero rows past the frame) and ``num_points``; :class:`BucketError` if the
+    points do not fit (the voxels and tables are counted by the program)."""
+    if prep.num_points > bucket.points:
+        raise BucketError(f"{prep.name}: does not fit bucket {bucket.name!r} ({prep.num_points} "
+                          f"points; it holds {bucket.points})")
+    pts = np.zeros((bucket.points, prep.points.shape[1]), np.float32)
+    pts[:prep.num_points] = prep.points
+    return [pts, np.asarray(prep.num_points, np.int32)]
 
 
 def needs_overflow(needs: np.ndarray, bucket: Bucket, layout: Layout, num_points: int,

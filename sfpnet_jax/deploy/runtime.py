@@ -25,9 +25,10 @@ from typing import Any, Iterable, Iterator, Sequence
 import jax
 import numpy as np
 
-from sfpnet_jax.deploy.host import (TABLES, Bucket, BucketError, Layout, Prepared, PreparedVoxels,
-                                    choose_bucket, needs_overflow, pack, pack_voxels, prepare,
-                                    prepare_points)
+from sfpnet_jax.deploy.host import (DEVICE_TABLES, TABLES, Bucket, BucketError, Layout, Prepared,
+                                    PreparedPoints, PreparedVoxels, choose_bucket, needs_overflow,
+                                    pack, pack_points, pack_voxels, prepare, prepare_points,
+                                    prepare_raw)
 from sfpnet_jax.errors import UserInputError
 
 FORMAT = "sfpnet-jax-export"
@@ -375,7 +376,8 @@ class Segmenter:
         self.input_channels = int(meta["input_channels"])
         self.tables = str(meta.get("tables", "host"))
         """``host``: this process builds the neighbour tables (NumPy); ``device``: the program
-        does, from padded voxels (the export's ``--tables``)."""
+        does, from padded voxels; ``points``: the program voxelizes the padded points too (the
+        export's ``--tables``)."""
         self.backend = backend
         self._exported = programs
         self._weights = tuple(weights)          # on the device once, leading arguments of every call
@@ -623,10 +625,15 @@ class Segmenter:
     # ------------------------------------------------------------------------------------------
 
     def prepare(self, points: np.ndarray, name: str = "frame"
-                ) -> tuple[Prepared | PreparedVoxels, Bucket, list[np.ndarray]]:
-        """Host work of one frame: voxelize, tables (host-table exports only), the bucket and
-        its padded inputs. With device tables the bucket is the smallest that holds the frame's
-        voxels and points; the program reports the rest (:meth:`_finish`)."""
+                ) -> tuple[Prepared | PreparedVoxels | PreparedPoints, Bucket, list[np.ndarray]]:
+        """Host work of one frame: check it, voxelize (not for exports from points), tables
+        (host-table exports only), the bucket and its padded inputs. With device tables the
+        bucket is the smallest that holds the frame's voxels (when known here) and points; the
+        program reports the rest (:meth:`_finish`)."""
+        if self.tables == "points":
+            prep = prepare_raw(points, self.layout, where=name)
+            bucket = self._device_buckets(prep)[0]
+            return prep, bucket, pack_points(prep, bucket)
         if self.tables == "device":
             prep = prepare_points(points, self.layout, voxel_size=self.voxel_size,
                                   point_range=self.point_range, where=name)
@@ -637,13 +644,16 @@ class Segmenter:
         bucket = choose_bucket(prep, self.buckets, self.layout)
         return prep, bucket, pack(prep, bucket, self.layout)
 
-    def _device_buckets(self, prep: PreparedVoxels) -> list[Bucket]:
-        """The buckets, smallest first, that hold ``prep``'s level-0 voxels and points."""
+    def _device_buckets(self, prep: PreparedVoxels | PreparedPoints) -> list[Bucket]:
+        """The buckets, smallest first, that hold ``prep``'s level-0 voxels (when voxelized
+        here) and points."""
+        voxels = getattr(prep, "num_voxels", 0)
         fits = [b for b in sorted(self.buckets, key=lambda b: b.voxels[0])
-                if b.voxels[0] >= prep.num_voxels and b.points >= prep.num_points]
+                if b.voxels[0] >= voxels and b.points >= prep.num_points]
         if not fits:
             largest = max(self.buckets, key=lambda b: b.voxels[0])
-            raise BucketError(f"{prep.name}: frame of {prep.num_points} points / {prep.num_voxels} voxels "
+            what = f" / {voxels} voxels" if isinstance(prep, PreparedVoxels) else ""
+            raise BucketError(f"{prep.name}: frame of {prep.num_points} points{what} "
                               f"does not fit the largest exported bucket {largest.name!r} (it holds "
                               f"{largest.voxels[0]} voxels, {largest.points} points); re-export with "
                               "larger --capacities (frames are never truncated)")
@@ -659,11 +669,11 @@ class Segmenter:
 
     def run(self, bucket: Bucket, inputs: Sequence[np.ndarray]) -> tuple[jax.Array, ...]:
         """Dispatch the program of ``bucket`` (asynchronously): ``(voxel logits, point labels)``,
-        and ``needs`` with device tables."""
+        and ``needs`` with device tables, and ``point_voxel`` from points."""
         return self._call(bucket.name)(*self._weights, *inputs)
 
     def _finish(self, prep, outputs, return_probs: bool, bucket: Bucket | None = None):
-        if self.tables == "device":
+        if self.tables in DEVICE_TABLES:
             outputs = self._fit_device(prep, bucket, outputs)
         logits, labels = outputs[0], outputs[1]
         labels = np.asarray(labels)[:prep.num_points]
@@ -671,7 +681,10 @@ class Segmenter:
             self._submit_remaining_aot()
         if not return_probs:
             return labels
-        if isinstance(prep, PreparedVoxels):
+        if isinstance(prep, PreparedPoints):
+            z = np.asarray(logits)[:int(np.asarray(outputs[2])[0])]
+            rows = np.asarray(outputs[3])[:prep.num_points]
+        elif isinstance(prep, PreparedVoxels):
             z, rows = np.asarray(logits)[:prep.num_voxels], prep.inverse
         else:
             z, rows = np.asarray(logits)[:prep.voxels[0]], prep.point_voxel
@@ -680,7 +693,7 @@ class Segmenter:
         probs = z / z.sum(-1, keepdims=True)
         return labels, probs[rows]
 
-    def _fit_device(self, prep: PreparedVoxels, bucket: Bucket, outputs):
+    def _fit_device(self, prep: PreparedVoxels | PreparedPoints, bucket: Bucket, outputs):
         """The outputs of the first bucket whose capacities held ``prep`` (by the program's
         ``needs``): a frame whose coarser levels or rulebooks overflowed runs again in the next
         larger bucket; :class:`BucketError` if none holds it (never truncated)."""
@@ -689,7 +702,8 @@ class Segmenter:
         start = next(i for i, b in enumerate(candidates) if b.name == bucket.name)
         for b in candidates[start:]:
             if b is not bucket:
-                outputs = self.run(b, pack_voxels(prep, b))
+                pack_of = pack_points if isinstance(prep, PreparedPoints) else pack_voxels
+                outputs = self.run(b, pack_of(prep, b))
             why = needs_overflow(np.asarray(outputs[2]), b, self.layout, prep.num_points, prep.name)
             if why is None:
                 return outputs
