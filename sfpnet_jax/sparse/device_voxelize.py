@@ -12,7 +12,8 @@ per-voxel sums in float64. A float32 grid would put points within ~1e-7 of a vox
 the neighbouring voxel (a few points per 100k-point frame, and every point clamped to the upper
 face of ``point_range``: ``(50 - -50) / 0.1`` is ``1000`` in float64 but ``999.99994`` in
 float32), so these steps run in float64 here too (``jax.enable_x64`` around them: IEEE
-subtraction, division and floor are the same on every backend and in NumPy). The sums add the
+subtraction, division and floor are the same on XLA:CPU, XLA:GPU and in NumPy, provided that
+no compiler turns the division into a multiplication: :func:`_divide`). The sums add the
 points of a voxel in input order, as the host's ``bincount`` does: on XLA:CPU (sequential
 scatter) the features are bit for bit the host's. Inputs are float32 (what LiDAR files hold);
 float64 points are rounded to float32 first.
@@ -75,6 +76,16 @@ def grid_constants(voxel_size: float | Sequence[float], point_range: Sequence[fl
     return vs, pr, org
 
 
+def _divide(num: jax.Array, den: jax.Array) -> jax.Array:
+    """``num / den`` with ``den`` broadcast, divided element by element as IEEE (and NumPy) do.
+    XLA:CPU's simplifier rewrites a division by a broadcast (a constant, a scalar, a column)
+    into a multiplication by its reciprocal, which rounds differently (measured: ``35.3 / 0.1``
+    gives 352.99999999999994 divided, 353.0 by the reciprocal: another voxel). The divisor is
+    therefore made a value of the full shape (``den + 0 * num``; ``num`` is finite here), which
+    no rule of the simplifier turns into a reciprocal."""
+    return num / (den + 0.0 * num)
+
+
 def voxelize_on_device(points: jax.Array, num_points: jax.Array, *, capacity: int,
                        voxel_size: float | Sequence[float],
                        point_range: Sequence[float] | None = None,
@@ -94,7 +105,7 @@ def voxelize_on_device(points: jax.Array, num_points: jax.Array, *, capacity: in
         xyz = pts[:, :3]
         if pr is not None:
             xyz = jnp.clip(xyz, jnp.asarray(pr[:3]), jnp.asarray(pr[3:]))
-        grid = jnp.floor((xyz - jnp.asarray(org)) / jnp.asarray(vs))       # [P, 3] float64
+        grid = jnp.floor(_divide(xyz - jnp.asarray(org), jnp.asarray(vs)))  # [P, 3] float64
         fits = jnp.abs(grid) < _COORD_LIMIT
         in_range = jnp.all(fits | ~valid[:, None])
         grid = jnp.where(fits & valid[:, None], grid, 0.0).astype(jnp.int32)
@@ -120,7 +131,7 @@ def voxelize_on_device(points: jax.Array, num_points: jax.Array, *, capacity: in
         sums = jax.ops.segment_sum(values, row, num_segments=capacity, indices_are_sorted=True)
         counts = jax.ops.segment_sum(real.astype(jnp.float64), row, num_segments=capacity,
                                      indices_are_sorted=True)
-        means = sums / jnp.maximum(counts, 1.0)[:, None]
+        means = _divide(sums, jnp.maximum(counts, 1.0)[:, None])
         feats = means[:, :num_c].astype(jnp.float32)
         vox_xyz = means[:, num_c:].astype(jnp.float32)
     out = DeviceVoxels(coords=coords, feats=feats, xyz=vox_xyz, inverse=inverse,
