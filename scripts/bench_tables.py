@@ -12,7 +12,8 @@ warm-up), the device builder's compile time and median time at the host batch's 
 (so both build the same arrays, checked equal), and their ratio. ``--targets``: each named
 accelerator target's compiled memory (temporaries) and, on GPUs, kernel launches of the device
 builder (needs the compiler plugin, docs/accelerators.md; missing plugins are reported).
-``--segmenter``: ``Segmenter.segment()`` latency and host share with host and with device tables
+``--segmenter``: ``Segmenter.segment()`` latency and host share with host tables, device tables and
+from points (``--forms``)
 (scripts/bench_infer.py's frames: ``default`` a 32-beam frame at 0.2 m, ``paper`` a
 ``--paper_lidar`` frame at 0.1 m), and whether their labels agree.
 """
@@ -103,10 +104,15 @@ def bench_target(target: str, size: str, kernels) -> dict:
     return out
 
 
-def bench_segmenter(which: str, repeats: int, tmp: pathlib.Path, lidar: str | None) -> dict:
+FORMS = ("host", "device", "points")
+
+
+def bench_segmenter(which: str, repeats: int, tmp: pathlib.Path, lidar: str | None,
+                    forms: tuple[str, ...] = FORMS, platforms: tuple[str, ...] = ("cpu",)) -> dict:
     """``Segmenter.segment()`` of one simulated frame (bench_infer's frames and configs, random
-    weights), exported once with host and once with device tables (the same single bucket):
-    p50 latency and the host's share of it (voxelize + tables + padding, :meth:`Segmenter.prepare`)."""
+    weights), exported with host tables, with device tables and from points (the same single
+    bucket): p50 latency and the host's share of it (:meth:`Segmenter.prepare`: voxelize +
+    tables + padding, voxelize + padding, or checking + padding)."""
     import numpy as np
 
     from bench_infer import model_and_frames
@@ -122,10 +128,10 @@ def bench_segmenter(which: str, repeats: int, tmp: pathlib.Path, lidar: str | No
     scanned = [host.prepare(points, layout, voxel_size=voxel, point_range=pr)]
     res = {"config": which, "points": int(len(points)), "voxels": int(scanned[0].voxels[0])}
     segs = {}
-    for tables in ("host", "device"):
+    for tables in forms:
         out = tmp / f"{which}-{tables}"
         ex.export_model(out, model_cfg, variables, scanned=scanned, voxel_size=voxel, point_range=pr,
-                        class_names=info.class_names, tile=int(config.tile), platforms=("cpu",),
+                        class_names=info.class_names, tile=int(config.tile), platforms=platforms,
                         tables=tables, source="random weights", log=lambda *_: None)
         seg = Segmenter.load(out)
         t0 = time.perf_counter()
@@ -133,7 +139,8 @@ def bench_segmenter(which: str, repeats: int, tmp: pathlib.Path, lidar: str | No
         res[f"{tables}_first_segment_s"] = time.perf_counter() - t0
         segs[tables] = seg
     labels = {t: seg.segment(points) for t, seg in segs.items()}
-    res["labels_equal"] = float(np.mean(labels["host"] == labels["device"]))
+    for t in forms[1:]:
+        res[f"labels_equal_{t}"] = float(np.mean(labels[forms[0]] == labels[t]))
     rows = {t: {"segment": [], "prepare": []} for t in segs}
     for _ in range(repeats):                      # interleaved: drift hits both alike
         for t, seg in segs.items():
@@ -143,11 +150,13 @@ def bench_segmenter(which: str, repeats: int, tmp: pathlib.Path, lidar: str | No
             t0 = time.perf_counter()
             seg.prepare(points)
             rows[t]["prepare"].append(time.perf_counter() - t0)
+    res["forms"] = {}
     for t, r in rows.items():
         seg_s, prep_s = statistics.median(r["segment"]), statistics.median(r["prepare"])
-        res[t] = {"segment_p50_s": seg_s, "prepare_p50_s": prep_s, "host_share": prep_s / seg_s,
+        res["forms"][t] = {"segment_p50_s": seg_s, "prepare_p50_s": prep_s, "host_share": prep_s / seg_s,
                   "segment_times": r["segment"]}
-    res["device_over_host"] = res["device"]["segment_p50_s"] / res["host"]["segment_p50_s"]
+    for t in forms[1:]:
+        res[f"{t}_over_{forms[0]}"] = res["forms"][t]["segment_p50_s"] / res["forms"][forms[0]]["segment_p50_s"]
     return res
 
 
@@ -158,7 +167,12 @@ def main(argv=None) -> int:
     ap.add_argument("--targets", default="", help="accelerator targets to compile for (e.g. h100-80gb)")
     ap.add_argument("--no_cpu", action="store_true", help="skip the CPU timings")
     ap.add_argument("--segmenter", default="", help="configs (default,paper) whose Segmenter.segment() "
-                    "is timed with host and with device tables")
+                    "is timed with host tables, device tables and from points")
+    ap.add_argument("--forms", default=",".join(FORMS), help="the export forms --segmenter compares "
+                    "(the first is the baseline)")
+    ap.add_argument("--keep_exports", default="", help="write --segmenter's exports here (for "
+                    "scripts/aot_check.py --export) instead of a temporary folder")
+    ap.add_argument("--export_platforms", default="cpu", help="platforms of --segmenter's exports")
     ap.add_argument("--paper_lidar", default="64x1900", help="BEAMSxAZIMUTH of the paper config's frame")
     ap.add_argument("--json", default="")
     args = ap.parse_args(argv)
@@ -189,19 +203,22 @@ def main(argv=None) -> int:
                   f"peak {r['peak_bytes'] / 1e9:.3f} GB, kernels {r.get('kernels', '-')}, "
                   f"loop iterations {r.get('loop_iterations', '-')}, compile {r['compile_s']:.1f} s")
     result["segmenter"] = []
+    forms = tuple(args.forms.split(","))
     for which in filter(None, args.segmenter.split(",")):
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            r = bench_segmenter(which, args.repeats, pathlib.Path(tmp),
-                                args.paper_lidar if which == "paper" else None)
+            r = bench_segmenter(which, args.repeats, pathlib.Path(args.keep_exports or tmp),
+                                args.paper_lidar if which == "paper" else None, forms,
+                                tuple(args.export_platforms.split(",")))
         result["segmenter"].append(r)
-        for t in ("host", "device"):
-            print(f"Segmenter {which} ({r['points']} points, {r['voxels']} voxels), {t} tables: segment p50 "
-                  f"{r[t]['segment_p50_s']:.3f} s, host share {100 * r[t]['host_share']:.0f}%, "
+        for t in forms:
+            print(f"Segmenter {which} ({r['points']} points, {r['voxels']} voxels), {t}: segment p50 "
+                  f"{r['forms'][t]['segment_p50_s']:.3f} s, host share {100 * r['forms'][t]['host_share']:.1f}%, "
                   f"first segment {r[f'{t}_first_segment_s']:.1f} s")
-        print(f"  device / host tables: {r['device_over_host']:.2f}x; labels equal on "
-              f"{100 * r['labels_equal']:.2f}% of points")
+        for t in forms[1:]:
+            print(f"  {t} / {forms[0]}: {r[f'{t}_over_{forms[0]}']:.2f}x; labels equal on "
+                  f"{100 * r[f'labels_equal_{t}']:.2f}% of points")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1, default=str))
     return 0

@@ -200,3 +200,33 @@ def test_jit_compatible_without_host_values():
     levels, order, report = out
     assert [lv.valid.shape[0] for lv in levels] == list(CAPS.voxels)
     assert levels[0].rulebook(KernelSpec.cubic(5)).in_rows.shape == (3072, TILE)
+
+
+def test_capacities_grow_to_what_a_batch_needs():
+    """The training loop's rule: a report fits the capacities it was built at or not
+    (``report_fits``, traced), and ``grown_capacities`` grows only what overflowed, to the
+    policy's capacity of the count (what the host builder would pad to)."""
+    rng = np.random.default_rng(11)
+    frames = [_frame(rng, 1200, 9, "a"), _frame(rng, 400, 5, "b")]
+    coords = np.zeros((CAPS.voxels[0], 4), np.int32)
+    rows = np.concatenate([np.c_[np.full(len(f.coords), b), f.coords] for b, f in enumerate(frames)])
+    coords[:len(rows)] = rows
+    valid = np.arange(CAPS.voxels[0]) < len(rows)
+    rep = _count(coords, valid, CAPS, 2)
+    needs = np.asarray(D.report_vector(rep))
+    assert bool(D.report_fits(rep, CAPS))
+    vec = D.capacity_vector(CAPS)
+    assert len(vec) + 2 == needs.shape[0] and (needs[:len(vec)] <= np.asarray(vec)).all()
+    nl = len(CAPS.voxels)
+    # level 1 and the first kernel of level 0 one short of what the batch needs
+    small = D.capacities_for(CAPS.kernels, [CAPS.voxels[0], int(needs[1]) - 1, CAPS.voxels[2]],
+                             [int(needs[nl]) - 1] + list(vec[nl + 1:]), TILE)
+    assert not bool(D.report_fits(rep, small))
+    policy = CapacityPolicy()
+    grown = D.grown_capacities(small, needs, policy)
+    gv = D.capacity_vector(grown)
+    assert gv[1] == policy.voxels(int(needs[1])) and gv[nl] == policy.tiles(int(needs[nl]))
+    assert gv[:1] + gv[2:nl] + gv[nl + 1:] == vec[:1] + vec[2:nl] + vec[nl + 1:]   # the rest as it was
+    assert bool(D.report_fits(rep, grown))
+    with pytest.raises(TableError, match="duplicate"):
+        D.grown_capacities(small, np.r_[needs[:-1], 1], policy)

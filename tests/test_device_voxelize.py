@@ -20,7 +20,7 @@ def _frame(num_points: int, seed: int) -> np.ndarray:
     k = num_points // 10
     xyz[:k] = np.round(xyz[:k] / 0.1) * 0.1                # on faces of 0.1 m voxels
     xyz[k:2 * k] = np.round(xyz[k:2 * k] * 4) / 4          # on faces of 0.25 m voxels (exact)
-    xyz[2 * k:2 * k + 20, 0] = 20.0                        # on the range's upper face
+    xyz[2 * k:2 * k + 20, 0] = 20.0                        # on the range's faces
     xyz[2 * k + 20:2 * k + 40, 2] = 5.0
     feats = np.c_[xyz, rng.uniform(0, 1, num_points)]
     return feats.astype(np.float32)
@@ -46,6 +46,7 @@ def _assert_same(dev, host, num_points: int, capacity: int) -> None:
     dict(voxel_size=0.1, point_range=RANGE),
     dict(voxel_size=0.25, point_range=RANGE),
     dict(voxel_size=(0.3, 0.2, 0.1)),                          # no range: origin 0, negative coords
+    # 15.25 - -20.05 = 35.3: 35.3 / 0.1 is voxel 352 divided, 353 by XLA:CPU's reciprocal
     dict(voxel_size=0.1, point_range=RANGE, origin=(-20.05, -20.0, -3.0)),
 ], ids=["range", "exact-faces", "anisotropic-unclamped", "origin"])
 def test_device_voxelizer_equals_host_voxelizer(grid):
@@ -58,8 +59,9 @@ def test_device_voxelizer_equals_host_voxelizer(grid):
 
 
 def test_points_on_faces_need_the_float64_grid():
-    """The frames above can tell the two grids apart: in float32, points on the range's upper
-    face (and on voxel faces) land in other voxels than the host's float64 grid puts them."""
+    """The frames above can tell the two grids apart: in float32, points on voxel faces (a
+    coordinate stored as 15.7 is 356.99999809 voxels above -20) land in other voxels than the
+    host's float64 grid puts them."""
     points = _frame(3000, 0)
     host = voxelize(points, 0.1, mode="mean", point_range=RANGE)
     xyz = np.clip(points[:, :3], np.float32(RANGE[:3]), np.float32(RANGE[3:]))

@@ -67,6 +67,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.compute_dtype = "float32"          # or "bfloat16" (matmuls and activations; params stay fp32)
     c.tile = 256                         # rulebook tile size
     c.capacity_growth = 1.25
+    # neighbour tables of the training batches: "host" (NumPy in the data workers), "device"
+    # (inside the train step), "auto" (device on GPUs, host on CPUs and TPUs: docs/engine.md)
+    c.tables = "auto"
     c.shape_warmup_batches = 8           # batches read ahead to size the padded shapes (fewer compiles)
     c.num_workers = 2                    # grain worker processes (0: in the main process)
     c.prefetch = 2                       # batches buffered per worker

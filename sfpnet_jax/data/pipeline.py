@@ -40,7 +40,8 @@ from sfpnet_jax import interrupt
 from sfpnet_jax.data import BadFrame, Frame, SkipLog
 from sfpnet_jax.errors import ConfigError
 from sfpnet_jax.model.config import SFPNetConfig
-from sfpnet_jax.sparse.batch import (CapacityPolicy, FrameVoxels, SparseBatch, build_batch,
+from sfpnet_jax.sparse.batch import (CapacityPolicy, FrameVoxels, SparseBatch, VoxelBatch, build_batch,
+                                     build_voxel_batch,
                                      stack_for_devices)
 from sfpnet_jax.sparse.tables import DEFAULT_TILE
 from sfpnet_jax.sparse.voxelize import VoxelizationError, Voxels, voxelize
@@ -128,9 +129,15 @@ class Packer:
     policy: CapacityPolicy
     ignore_label: int
     with_points: bool
+    tables: str = "host"
+    """``host``: each batch with its tables (:class:`SparseBatch`); ``device``: the padded
+    level-0 voxels only (:class:`VoxelBatch`: the step builds the tables)."""
 
-    def build(self, frames: Sequence[FrameVoxels]) -> SparseBatch:
+    def build(self, frames: Sequence[FrameVoxels]) -> SparseBatch | VoxelBatch:
         """One device's batch (no device axis) of up to ``frames_per_device`` frames."""
+        if self.tables == "device":
+            return build_voxel_batch(frames, num_frames=self.frames_per_device, policy=self.policy,
+                                     ignore_label=self.ignore_label, with_points=self.with_points)
         return build_batch(frames, self.kernels, num_frames=self.frames_per_device, policy=self.policy,
                            tile=self.tile, ignore_label=self.ignore_label, with_points=self.with_points)
 
@@ -369,15 +376,16 @@ def policy_from_config(config) -> CapacityPolicy:
 
 
 def packer(config, model_cfg: SFPNetConfig, num_devices: int, with_points: bool, ignore_label: int,
-           frames: int | None = None) -> Packer:
+           frames: int | None = None, tables: str = "host") -> Packer:
     """The packer of an experiment config: ``frames`` (default ``batch_size``) frames over
-    ``num_devices`` devices."""
+    ``num_devices`` devices; ``tables``: where the tables are built (:class:`Packer`)."""
     frames = int(config.batch_size if frames is None else frames)
     if frames % num_devices:
         raise ConfigError(f"batch_size={frames} is not divisible by {num_devices} devices")
     return Packer(kernels=tuple(tuple(k) for k in model_cfg.kernels_per_level()), num_devices=num_devices,
                   frames_per_device=frames // num_devices, tile=int(config.tile),
-                  policy=policy_from_config(config), ignore_label=ignore_label, with_points=with_points)
+                  policy=policy_from_config(config), ignore_label=ignore_label, with_points=with_points,
+                  tables=tables)
 
 
 def steps_per_epoch(num_frames: int, batch_size: int) -> int:
@@ -423,7 +431,7 @@ _ENDLESS = 2 ** 62
 
 def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, start_step: int,
                   num_workers: int | None = None, *, shard: int = 0, num_shards: int = 1,
-                  skips: SkipLog | None = None) -> Iterator[SparseBatch]:
+                  skips: SkipLog | None = None, tables: str = "host") -> Iterator[SparseBatch]:
     """Endless training batches from global step ``start_step`` on (drop-remainder epochs).
 
     ``num_shards > 1`` (one shard per process): the global batch of ``batch_size`` frames is
@@ -433,15 +441,16 @@ def train_batches(dataset, config, model_cfg: SFPNetConfig, num_devices: int, st
     ``(seed, epoch)`` and the frame's position), so a run over several processes sees exactly
     the frames of a one-process run, and resumes exactly. One grain pipeline (one set of worker
     processes) serves every epoch. Frames skipped as bad are left out of their batch and
-    recorded in ``skips``.
+    recorded in ``skips``. ``tables="device"``: the batches are :class:`VoxelBatch` es (no
+    tables; the step builds them).
     """
     spe = steps_per_epoch(len(dataset), config.batch_size)
     if config.batch_size % num_shards or not 0 <= shard < num_shards:
         raise ConfigError(f"batch_size={config.batch_size} does not split into {num_shards} "
                           f"process shards (shard {shard})")
     local = config.batch_size // num_shards
-    pack = PackGood(packer(config, model_cfg, num_devices, False, dataset.info.ignore_label, frames=local),
-                    int(dataset.info.num_input_channels))
+    pack = PackGood(packer(config, model_cfg, num_devices, False, dataset.info.ignore_label, frames=local,
+                           tables=tables), int(dataset.info.num_input_channels))
     aug = Augment.from_config(config.augment)
     vox = Voxelizer(float(config.voxel_size), True, int(config.voxel_max), tuple(config.point_range))
     element = TrainElement(dataset, int(config.seed), spe, local, shard, num_shards,

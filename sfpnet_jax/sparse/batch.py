@@ -29,7 +29,8 @@ from sfpnet_jax.sparse.tables import DEFAULT_TILE, KernelSpec
 __all__ = [
     "CapacityError", "CapacityPolicy", "FrameVoxels", "Level", "MissingKernelError",
     "ShapeStabilizer", "SparseBatch", "build_batch", "check_kernels", "count_shapes",
-    "placeholder_batch", "repad", "shape_signature", "stack_for_devices",
+    "placeholder_batch", "repad", "shape_signature", "stack_for_devices", "VoxelBatch",
+    "build_voxel_batch",
 ]
 
 
@@ -112,6 +113,35 @@ class SparseBatch:
         return self.levels[0].sample_id
 
 
+@struct.dataclass
+class VoxelBatch:
+    """The level-0 voxels of a batch, padded, without tables: what the input pipeline sends
+    when the device builds the tables (``tables="device"``,
+    :func:`sfpnet_jax.sparse.device_tables.assemble_voxel_batch` turns it into a
+    :class:`SparseBatch` inside the step). Rows are in the frames' order, unsorted.
+
+    coords: [N0, 4] int32 (frame, c0, c1, c2); padding rows are zero and not ``valid``.
+    valid:  [N0] bool.
+    feats, xyz, labels: as :class:`SparseBatch` (labels ``ignore_label`` on padding, or None).
+    point_rows: [P] int32 the input row of every point (padding: N0), or None;
+    point_labels, point_sample: as :class:`SparseBatch`.
+    """
+
+    coords: jax.Array
+    valid: jax.Array
+    feats: jax.Array
+    xyz: jax.Array
+    labels: jax.Array | None = None
+    point_rows: jax.Array | None = None
+    point_labels: jax.Array | None = None
+    point_sample: jax.Array | None = None
+    num_frames: int = struct.field(pytree_node=False, default=1)
+
+    @property
+    def capacity(self) -> int:
+        return self.valid.shape[-1]
+
+
 @dataclasses.dataclass(frozen=True)
 class FrameVoxels:
     """The host inputs of one frame: voxel coordinates ``[V, 3]`` int, features ``[V, F]``,
@@ -126,6 +156,63 @@ class FrameVoxels:
     point_labels: np.ndarray | None = None
     name: str = "frame"
     xyz: np.ndarray | None = None
+
+
+def _frame_arrays(frames: Sequence[FrameVoxels]):
+    """Each frame's ``(frame, c0, c1, c2)`` coordinates, features, positions and labels,
+    checked (a ``ValueError`` naming the frame)."""
+    coords_list, feats_list, xyz_list, label_list = [], [], [], []
+    for b, f in enumerate(frames):
+        c = np.asarray(f.coords)
+        if c.ndim != 2 or c.shape[1] != 3 or c.shape[0] == 0:
+            raise ValueError(f"{f.name}: coords must be non-empty [V, 3], got {c.shape}")
+        if np.asarray(f.feats).shape[0] != c.shape[0]:
+            raise ValueError(f"{f.name}: {c.shape[0]} voxels but feats have {np.asarray(f.feats).shape}")
+        if f.labels is not None and np.asarray(f.labels).shape != (c.shape[0],):
+            raise ValueError(f"{f.name}: {c.shape[0]} voxels but labels have {np.asarray(f.labels).shape}")
+        coords_list.append(np.concatenate([np.full((c.shape[0], 1), b, np.int64), c], 1))
+        feats_list.append(np.asarray(f.feats, np.float32))
+        xyz = feats_list[-1][:, :3] if f.xyz is None else np.asarray(f.xyz, np.float32)
+        if xyz.shape != (c.shape[0], 3):
+            raise ValueError(f"{f.name}: {c.shape[0]} voxels but xyz has shape {xyz.shape}")
+        xyz_list.append(xyz)
+        if f.labels is not None:
+            label_list.append(np.asarray(f.labels, np.int32))
+    return coords_list, feats_list, xyz_list, label_list
+
+
+def build_voxel_batch(frames: Sequence[FrameVoxels], *, num_frames: int | None = None,
+                      policy: CapacityPolicy = CapacityPolicy(), ignore_label: int = 255,
+                      with_points: bool = False) -> VoxelBatch:
+    """Pack frames into one :class:`VoxelBatch`: the level-0 voxels and points padded to the
+    policy's capacities, no tables (the device builds them: ``tables="device"``). The same
+    checks and capacity limit as :func:`build_batch`."""
+    if not frames:
+        raise ValueError("build_voxel_batch: no frames")
+    num_frames = len(frames) if num_frames is None else int(num_frames)
+    if num_frames < len(frames):
+        raise ValueError(f"build_voxel_batch: {len(frames)} frames but num_frames={num_frames}")
+    coords_list, feats_list, xyz_list, label_list = _frame_arrays(frames)
+    coords = np.concatenate(coords_list)
+    n0 = coords.shape[0]
+    if n0 > policy.max_voxels:
+        raise CapacityError(f"batch of {n0} voxels exceeds CapacityPolicy.max_voxels="
+                            f"{policy.max_voxels} (frames: {', '.join(f.name for f in frames)})")
+    cap0 = policy.voxels(n0)
+    pc = np.zeros((cap0, 4), np.int32)
+    pc[:n0] = coords
+    valid = np.zeros(cap0, bool)
+    valid[:n0] = True
+    labels = np.concatenate(label_list) if len(label_list) == len(frames) else None
+    pf, px, pl = pad_voxels(np.concatenate(feats_list), np.concatenate(xyz_list), labels, cap0,
+                            ignore_label)
+    rows = plab = sample = None
+    if with_points:
+        (prow, pframe), point_labels = _point_rows(frames, [len(c) for c in coords_list])
+        rows, plab, sample = pad_points(prow, pframe, point_labels, policy.points(prow.shape[0]),
+                                        cap0, num_frames, ignore_label)
+    return VoxelBatch(coords=pc, valid=valid, feats=pf, xyz=px, labels=pl, point_rows=rows,
+                      point_labels=plab, point_sample=sample, num_frames=num_frames)
 
 
 def build_batch(
@@ -168,23 +255,7 @@ def build_batch(
     if num_levels < 1:
         raise ValueError("build_batch: need at least one level of kernels")
 
-    coords_list, feats_list, xyz_list, label_list = [], [], [], []
-    for b, f in enumerate(frames):
-        c = np.asarray(f.coords)
-        if c.ndim != 2 or c.shape[1] != 3 or c.shape[0] == 0:
-            raise ValueError(f"{f.name}: coords must be non-empty [V, 3], got {c.shape}")
-        if np.asarray(f.feats).shape[0] != c.shape[0]:
-            raise ValueError(f"{f.name}: {c.shape[0]} voxels but feats have {np.asarray(f.feats).shape}")
-        if f.labels is not None and np.asarray(f.labels).shape != (c.shape[0],):
-            raise ValueError(f"{f.name}: {c.shape[0]} voxels but labels have {np.asarray(f.labels).shape}")
-        coords_list.append(np.concatenate([np.full((c.shape[0], 1), b, np.int64), c], 1))
-        feats_list.append(np.asarray(f.feats, np.float32))
-        xyz = feats_list[-1][:, :3] if f.xyz is None else np.asarray(f.xyz, np.float32)
-        if xyz.shape != (c.shape[0], 3):
-            raise ValueError(f"{f.name}: {c.shape[0]} voxels but xyz has shape {xyz.shape}")
-        xyz_list.append(xyz)
-        if f.labels is not None:
-            label_list.append(np.asarray(f.labels, np.int32))
+    coords_list, feats_list, xyz_list, label_list = _frame_arrays(frames)
     coords = np.concatenate(coords_list)
     n0 = coords.shape[0]
     if n0 > policy.max_voxels:

@@ -152,7 +152,10 @@ def _pad_to(a: np.ndarray, n: int, fill) -> np.ndarray:
 
 
 def repad(batch: SparseBatch, like: SparseBatch, ignore_label: int = 255) -> SparseBatch:
-    """Re-pad ``batch`` (NumPy leaves) to the capacities of ``like`` (each at least as large)."""
+    """Re-pad ``batch`` (NumPy leaves) to the capacities of ``like`` (each at least as large;
+    a :class:`~sfpnet_jax.sparse.batch.VoxelBatch` too)."""
+    if not hasattr(batch, "levels"):
+        return _repad_voxels(batch, like, ignore_label)
     levels = []
     caps = [lv.capacity for lv in batch.levels]
     new_caps = [lv.capacity for lv in like.levels]
@@ -184,6 +187,25 @@ def repad(batch: SparseBatch, like: SparseBatch, ignore_label: int = 255) -> Spa
         xyz=None if batch.xyz is None else _pad_to(batch.xyz, new0, 0.0),
         point_labels=(None if batch.point_labels is None
                       else _pad_to(batch.point_labels, like.point_labels.shape[0], ignore)),
+        point_sample=(None if batch.point_sample is None
+                      else _pad_to(batch.point_sample, like.point_sample.shape[0], batch.num_frames)))
+
+
+def _repad_voxels(batch, like, ignore_label: int):
+    """:func:`repad` of a :class:`~sfpnet_jax.sparse.batch.VoxelBatch` (level 0 and points)."""
+    old, new = batch.capacity, like.capacity
+    if new < old:
+        raise ValueError("repad: target capacity is smaller than the batch's")
+    rows = batch.point_rows
+    if rows is not None:
+        rows = _pad_to(np.where(np.asarray(rows) >= old, new, rows), like.point_rows.shape[0], new)
+    return batch.replace(
+        coords=_pad_to(batch.coords, new, 0), valid=_pad_to(batch.valid, new, False),
+        feats=_pad_to(batch.feats, new, 0.0), xyz=_pad_to(batch.xyz, new, 0.0),
+        labels=None if batch.labels is None else _pad_to(batch.labels, new, ignore_label),
+        point_rows=rows,
+        point_labels=(None if batch.point_labels is None
+                      else _pad_to(batch.point_labels, like.point_labels.shape[0], ignore_label)),
         point_sample=(None if batch.point_sample is None
                       else _pad_to(batch.point_sample, like.point_sample.shape[0], batch.num_frames)))
 

@@ -47,8 +47,9 @@ from sfpnet_jax.sparse.capacity import CapacityError, CapacityPolicy
 from sfpnet_jax.sparse.ops import Rulebook
 from sfpnet_jax.sparse.tables import DEFAULT_TILE, KernelSpec, TableError, covering_spec
 
-__all__ = ["TableCapacities", "TableReport", "assemble_batch", "build_batch_on_device", "build_levels",
-           "capacities_for", "check_report", "count_tables", "report_vector"]
+__all__ = ["TableCapacities", "TableReport", "assemble_batch", "assemble_voxel_batch",
+           "build_batch_on_device", "build_levels", "capacities_for", "check_report", "count_tables",
+           "grown_capacities", "report_fits", "report_vector"]
 
 _INT32_MAX = np.iinfo(np.int32).max
 
@@ -264,6 +265,10 @@ def _lower_bound(s_hi, s_lo, q_hi, q_lo, form: str = "auto"):
         return jnp.where(active & less, mid + 1, lo), jnp.where(active & ~less, mid, hi)
 
     bounds = (jnp.zeros(q_hi.shape, jnp.int32), jnp.full(q_hi.shape, n, jnp.int32))
+    # inside shard_map (the train step's tables): the carry varies as the keys do
+    from sfpnet_jax.sparse.lowering.common import vary_like  # noqa: PLC0415
+
+    bounds = vary_like(bounds, s_hi, s_lo, q_hi, q_lo)
 
     def looped():
         return lax.fori_loop(0, steps, step, bounds)[0]
@@ -600,6 +605,61 @@ def build_batch_on_device(coords: np.ndarray, feats: np.ndarray, xyz: np.ndarray
                                    num_frames=int(num_frames), ignore_label=int(ignore_label))
     check_report(report, capacities, where)
     return batch
+
+
+def report_fits(report: TableReport, capacities: TableCapacities) -> jax.Array:
+    """Whether a build at ``capacities`` is complete (bool, traced): every count within its
+    capacity, the keys' extent fits, no duplicate voxels. What a step checks before using the
+    batch (:func:`check_report` is the host's version, with the errors)."""
+    vec = report_vector(report)
+    caps = jnp.asarray(capacity_vector(capacities), jnp.int32)
+    n = caps.shape[0]
+    return jnp.all(vec[:n] <= caps) & (vec[n] == 1) & (vec[n + 1] == 0)
+
+
+def capacity_vector(capacities: TableCapacities) -> tuple[int, ...]:
+    """The capacities in :func:`report_vector`'s order (voxels per level, tiles per rulebook)."""
+    flat = list(capacities.voxels)
+    for li, row in enumerate(capacities.subm_tiles):
+        flat += [t for _, t in row]
+        if li < len(capacities.down_tiles):
+            flat.append(capacities.down_tiles[li])
+    return tuple(int(x) for x in flat)
+
+
+def grown_capacities(capacities: TableCapacities, needs: np.ndarray,
+                     policy: CapacityPolicy = CapacityPolicy()) -> TableCapacities:
+    """``capacities`` grown to hold ``needs`` (a :func:`report_vector`, e.g. the maximum over
+    devices), each grown dimension to the policy's capacity for its count; never smaller. A
+    :class:`TableError` for what no capacity fixes (key extent, duplicates)."""
+    needs = np.asarray(needs).reshape(-1)
+    nl = len(capacities.voxels)
+    cur = capacity_vector(capacities)
+    n = len(cur)
+    if needs.shape[0] != n + 2:
+        raise ValueError(f"grown_capacities: {needs.shape[0]} counts for {n} capacities + 2 flags")
+    if not needs[n]:
+        raise TableError("coordinate extent overflows the 31-bit keys of the device table builder "
+                         "(use tables='host' or a coarser voxel size)")
+    if needs[n + 1]:
+        raise TableError("the batch holds duplicate voxels")
+    new = [c if int(x) <= c else (policy.voxels(int(x)) if i < nl else policy.tiles(int(x)))
+           for i, (x, c) in enumerate(zip(needs[:n], cur))]
+    return capacities_for(capacities.kernels, new[:nl], new[nl:], capacities.tile)
+
+
+def assemble_voxel_batch(batch, capacities: TableCapacities, ignore_label: int = 255):
+    """``(SparseBatch, TableReport)`` of a :class:`~sfpnet_jax.sparse.batch.VoxelBatch` (one
+    device's, no device axis), its tables built at ``capacities`` (inside jit: the step's
+    batch). Check :func:`report_fits` before trusting the batch."""
+    if batch.capacity != capacities.voxels[0]:
+        raise ValueError(f"assemble_voxel_batch: {batch.capacity} level-0 rows, capacities hold "
+                         f"{capacities.voxels[0]}")
+    out, report, _ = assemble_batch(batch.coords, batch.valid, batch.feats, batch.xyz, batch.labels,
+                                    batch.point_rows, batch.point_labels, batch.point_sample,
+                                    capacities=capacities, num_frames=batch.num_frames,
+                                    ignore_label=ignore_label)
+    return out, report
 
 
 def _padded_voxels(coords: np.ndarray, cap0: int):

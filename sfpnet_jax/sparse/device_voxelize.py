@@ -9,9 +9,9 @@ true voxel count is always returned, so a frame with more voxels than the capaci
 
 Exactness: the host computes the grid ``floor((clip(xyz) - origin) / voxel_size)`` and the
 per-voxel sums in float64. A float32 grid would put points within ~1e-7 of a voxel face into
-the neighbouring voxel (a few points per 100k-point frame, and every point clamped to the upper
-face of ``point_range``: ``(50 - -50) / 0.1`` is ``1000`` in float64 but ``999.99994`` in
-float32), so these steps run in float64 here too (``jax.enable_x64`` around them: IEEE
+the neighbouring voxel (a point stored as 15.7, float32 15.69999981, is voxel 356 of 0.1 m above
+-20 in float64 and 357 in float32; on random coordinates about one in 40,000), so these steps
+run in float64 here too (``jax.enable_x64`` around them: IEEE
 subtraction, division and floor are the same on XLA:CPU, XLA:GPU and in NumPy, provided that
 no compiler turns the division into a multiplication: :func:`_divide`). The sums add the
 points of a voxel in input order, as the host's ``bincount`` does: on XLA:CPU (sequential

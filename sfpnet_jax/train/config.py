@@ -18,7 +18,8 @@ from sfpnet_jax.model.config import SFPNetConfig
 from sfpnet_jax.train.jsonsafe import jsonable  # re-exported: the experiments' JSON outputs use it
 
 __all__ = ["CONFIG_FILE", "dataset_kwargs", "dataset_info", "make_dataset", "model_config", "total_steps",
-           "optimizer_config", "make_optimizer_for", "jsonable", "config_to_json", "save_config"]
+           "optimizer_config", "make_optimizer_for", "jsonable", "config_to_json", "save_config",
+           "TABLES", "tables_for"]
 
 CONFIG_FILE = "config.json"
 
@@ -48,6 +49,29 @@ def model_config(config, info: DatasetInfo | None = None) -> SFPNetConfig:
     m["classes"] = info.num_classes
     m["compute_dtype"] = str(config.get("compute_dtype", "float32"))
     return SFPNetConfig.from_official(m)
+
+
+TABLES = ("auto", "host", "device")
+"""Where a training run builds its neighbour tables (``config.tables``): ``host`` (NumPy, in
+the data workers), ``device`` (inside the train step, from padded voxels), or ``auto``:
+``device`` on GPUs, ``host`` elsewhere. On the CPU the host builder is 6-10x faster than the
+device builder (``scripts/bench_tables.py``, docs/engine.md); TPUs gather poorly (XLA's cost
+model charges the builder 1.04 TB of traffic for a 30k-voxel frame), so they keep host tables
+until measured."""
+
+_TABLES_ON_DEVICE = ("gpu", "cuda", "rocm")
+
+
+def tables_for(config, devices) -> str:
+    """``host`` or ``device``: ``config.tables`` resolved for the devices the step runs on."""
+    from sfpnet_jax.errors import ConfigError  # noqa: PLC0415
+
+    choice = str(config.get("tables", "auto"))
+    if choice not in TABLES:
+        raise ConfigError(f"tables={choice!r}: expected one of {', '.join(TABLES)}")
+    if choice != "auto":
+        return choice
+    return "device" if devices and all(d.platform in _TABLES_ON_DEVICE for d in devices) else "host"
 
 
 def total_steps(config, num_frames: int) -> int:

@@ -46,7 +46,7 @@ from sfpnet_jax.train.optim import make_optimizer
 from sfpnet_jax.train.parallel import (agree_shapes, entry_spec, fetch, make_mesh, place, process_shard,
                                        shard_batch)
 from sfpnet_jax.train.state import TrainState, create_train_state
-from sfpnet_jax.train.step import create_model, make_train_step
+from sfpnet_jax.train.step import create_model, make_table_count, make_train_step
 from sfpnet_jax.train.variants import Entry, create_stacked_state, stacked_switches
 
 __all__ = ["NonFiniteLoss", "StepCache", "train_step_of", "TrainResult", "train_and_evaluate", "class_counts",
@@ -60,23 +60,83 @@ class NonFiniteLoss(RuntimeError):
 
 
 def train_step_of(cache: JitCache, config, model_cfg, num_steps: int, mesh, ignore_label: int,
-                  vmapped: bool = True, loss_cfg=None):
+                  vmapped: bool = True, loss_cfg=None, capacities=None):
     """``(optimizer, schedule, train_step)`` from ``cache``, built on a miss. The key is
     everything the step's trace reads (with :func:`~sfpnet_jax.train.jit_cache.trace_environment`):
     the model, the optimizer config and its schedule's length, the loss (``loss_cfg``, default
-    ``config.loss``), the ignored label, the mesh and the vmapping."""
+    ``config.loss``), the ignored label, the mesh, the vmapping and the device tables'
+    capacities (None: the batches carry their tables)."""
     loss_cfg = config.loss if loss_cfg is None else loss_cfg
     opt_cfg = config_lib.optimizer_config(config, num_steps)
     key = ("train_step", model_cfg, bool(vmapped), mesh, int(ignore_label),
-           config_lib.config_to_json(opt_cfg), config_lib.config_to_json(loss_cfg))
+           config_lib.config_to_json(opt_cfg), config_lib.config_to_json(loss_cfg), capacities)
 
     def build():
         optimizer, schedule = make_optimizer(opt_cfg)          # from exactly what the key holds
         step = make_train_step(create_model(model_cfg), optimizer, schedule, loss_cfg, int(ignore_label),
-                               mesh, vmapped=vmapped)
+                               mesh, vmapped=vmapped, capacities=capacities)
         return optimizer, schedule, step
 
     return cache.get_or_build(key, build)
+
+
+class DeviceTables:
+    """The table capacities of a run whose step builds its neighbour tables (``config.tables``
+    resolved to ``device``): counted on the device at the first batch and whenever the level-0
+    capacity changes (one small program, the maximum over devices, so every process chooses the
+    same), grown when a batch overflows them (the step reports it and leaves the state as it
+    was; :func:`train_and_evaluate` runs the batch again), and saved with every checkpoint, so a
+    resumed run builds at the same capacities as the uninterrupted one."""
+
+    def __init__(self, kernels, tile: int, policy, mesh, saved: dict | None = None):
+        from sfpnet_jax.sparse import device_tables  # noqa: PLC0415
+
+        self._dt = device_tables
+        self.kernels = tuple(tuple(k) for k in kernels)
+        self.tile = int(tile)
+        self.policy = policy
+        self._count = make_table_count(self.kernels, self.tile, mesh)
+        self.capacities = None
+        self.regrown = 0                  # batches run again at grown capacities
+        if saved:
+            self.capacities = device_tables.capacities_for(self.kernels, saved["voxels"], saved["tiles"],
+                                                           int(saved["tile"]))
+
+    def _flat(self, caps) -> tuple[list[int], list[int]]:
+        vec = list(self._dt.capacity_vector(caps))
+        nl = len(caps.voxels)
+        return vec[:nl], vec[nl:]
+
+    def fit(self, batch):
+        """The capacities for ``batch`` (a sharded :class:`~sfpnet_jax.sparse.batch.VoxelBatch`)."""
+        cap0 = int(batch.valid.shape[-1])
+        if self.capacities is not None and self.capacities.voxels[0] == cap0:
+            return self.capacities
+        needs = np.asarray(jax.device_get(self._count(batch)))
+        if self.capacities is None:
+            nl = len(self.kernels)
+            voxels, tiles = [cap0] + [1] * (nl - 1), [1] * (needs.shape[0] - 2 - nl)
+        else:
+            voxels, tiles = self._flat(self.capacities)
+            voxels[0] = cap0
+        base = self._dt.capacities_for(self.kernels, voxels, tiles, self.tile)
+        self.capacities = self._dt.grown_capacities(base, needs, self.policy)
+        return self.capacities
+
+    def grow(self, batch):
+        """Grow to hold ``batch``, which overflowed the capacities. Its counts come from the
+        counting program: the step's own are lower bounds past the first level that
+        overflowed (that level's rows were cut), so growing by them could take a run per level."""
+        needs = np.asarray(jax.device_get(self._count(batch)))
+        self.capacities = self._dt.grown_capacities(self.capacities, needs, self.policy)
+        self.regrown += 1
+        return self.capacities
+
+    def state_dict(self) -> dict | None:
+        if self.capacities is None:
+            return None
+        voxels, tiles = self._flat(self.capacities)
+        return {"voxels": voxels, "tiles": tiles, "tile": self.tile}
 
 
 class StepCache(JitCache):
@@ -170,6 +230,21 @@ def with_cached_frequency_weights(loss_cfg, dataset, workdir: str | pathlib.Path
     return out
 
 
+def _device_tables_step(steps, config, model_cfg, num_steps, mesh, ignore_label, stacked, loss_cfg,
+                        tables: DeviceTables, state, batch, rng, switches):
+    """One step whose tables the device builds: at the capacities that fit the batch, grown
+    and run again while the step reports an overflow (the state is unchanged by such a run).
+    Reads one flag per step from the device (the step cannot be queued ahead of it)."""
+    caps = tables.fit(batch)
+    while True:
+        _, _, train_step = train_step_of(steps, config, model_cfg, num_steps, mesh, ignore_label,
+                                         vmapped=stacked, loss_cfg=loss_cfg, capacities=caps)
+        state, metrics = train_step(state, batch, rng, switches)
+        if np.all(np.asarray(jax.device_get(metrics["tables_ok"])) > 0):
+            return state, {k: v for k, v in metrics.items() if not k.startswith("tables_")}
+        caps = tables.grow(batch)
+
+
 def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence[Entry] | None = None,
                        num_devices: int | None = None, mesh=None, stop_after: int | None = None,
                        quiet: bool = False, validate: bool = True, checkpoint: bool = True,
@@ -252,13 +327,23 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     rng = jax.random.PRNGKey(int(config.seed) + 1)
     evaluator = Evaluator(config, model_cfg, mesh, vmapped=stacked, steps=steps) if val_ds is not None else None
 
+    # Where the neighbour tables are built: in the data workers, or in the step (config.tables).
+    tables = config_lib.tables_for(config, list(mesh.devices.flat))
+    device_tables = None
+    if tables == "device":
+        from sfpnet_jax.data.pipeline import policy_from_config  # noqa: PLC0415
+
+        device_tables = DeviceTables(model_cfg.kernels_per_level(), int(config.tile),
+                                     policy_from_config(config), mesh,
+                                     saved=resumed_meta.get("table_capacities"))
+
     # The loop.
     stabilize = stabilizer or ShapeStabilizer(info.ignore_label)
     if jax.process_count() > 1 and stabilize.agree is None:
         stabilize.agree = agree_shapes        # equal padded shapes on every process
     shard, num_shards, local_devices = process_shard(mesh)
     raw = train_batches(train_ds, config, model_cfg, local_devices, start, shard=shard, num_shards=num_shards,
-                        skips=skips)
+                        skips=skips, tables=tables)
     end = num_steps if stop_after is None else min(num_steps, start + stop_after)
     # across processes the padded shapes are agreed once per read-ahead window, not per step
     # The padded shapes: sized on the first ``shape_warmup_batches`` batches of the run (which
@@ -290,7 +375,13 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
             host_batch = next(batches)
             t1 = time.perf_counter()
             wait_s += t1 - t0
-            state, metrics = train_step(state, shard_batch(host_batch, mesh), rng, switches)
+            batch = shard_batch(host_batch, mesh)
+            if device_tables is None:
+                state, metrics = train_step(state, batch, rng, switches)
+            else:
+                state, metrics = _device_tables_step(steps, config, model_cfg, num_steps, mesh, info.ignore_label,
+                                                     stacked, loss_cfg, device_tables, state, batch, rng,
+                                                     switches)
             if step == start:                 # the compile: wait for it once, to time it
                 jax.block_until_ready(metrics)
                 first_step_s = time.perf_counter() - t1
@@ -348,6 +439,8 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
                               f"{100 * scores['macc']:.1f}  OA {100 * scores['oa']:.1f}", flush=True)
             if save_now:
                 meta = {"epoch": step // spe, "step": step, "padded_shapes": stabilize.state_dict()}
+                if device_tables is not None:
+                    meta["table_capacities"] = device_tables.state_dict()
                 if stacked:
                     meta.update(entries=names, skipped=skipped.tolist())
                 # every process, with the global (replicated) arrays: orbax writes one copy

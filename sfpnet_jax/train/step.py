@@ -23,7 +23,8 @@ from sfpnet_jax.train.losses import focal_loss_terms
 from sfpnet_jax.train.parallel import AXIS, ENTRY_AXIS, entry_spec
 from sfpnet_jax.train.state import TrainState
 
-__all__ = ["LossAndGrads", "create_model", "for_mesh", "make_loss_and_grads", "make_grad_step", "make_train_step"]
+__all__ = ["LossAndGrads", "create_model", "for_mesh", "make_loss_and_grads", "make_grad_step", "make_train_step",
+           "make_table_count"]
 
 
 # shard_map's varying-manual-axes check: every value is typed by the mesh axes it varies over,
@@ -130,7 +131,7 @@ def make_grad_step(model: SFPNet, loss_cfg: Any, ignore_label: int, mesh: Mesh):
 
 
 def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, schedule, loss_cfg,
-                    ignore_label: int, mesh: Mesh, vmapped: bool = False):
+                    ignore_label: int, mesh: Mesh, vmapped: bool = False, capacities=None):
     """``train_step(state, batch, rng, switches) -> (state, metrics)``, jit-compiled.
 
     ``batch`` carries a leading device axis (sharded over the mesh); the state is replicated.
@@ -140,14 +141,23 @@ def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, sche
     draws its own drop-path masks (the key folds in its index; see :func:`make_loss_and_grads`).
     Non-finite loss or gradients leave the state unchanged and report ``finite=0``. The
     config's ``auto`` runtime choices are made for the mesh's devices (:func:`for_mesh`).
+
+    ``capacities`` (a :class:`~sfpnet_jax.sparse.device_tables.TableCapacities`): the batch is a
+    :class:`~sfpnet_jax.sparse.batch.VoxelBatch` and each device builds its tables at these
+    capacities inside the step. A batch that overflows them on any device leaves the state
+    unchanged (its step counter too) and reports ``tables_ok=0`` with ``tables_needs`` (the
+    counts, the maximum over devices: :func:`~sfpnet_jax.sparse.device_tables.report_vector`;
+    past a level that overflowed they are lower bounds), so the caller grows the capacities and
+    runs the batch again (the training loop does, sized by :func:`make_table_count`).
     """
     loss_and_grads = make_loss_and_grads(for_mesh(model, mesh), loss_cfg, ignore_label)
 
-    def device_step(state: TrainState, batch, rng, switches, entry=0):
+    def device_step(state: TrainState, batch, rng, switches, entry=0, tables=None):
         out = loss_and_grads(state, batch, rng, switches, entry)
         loss, grads, logits = out.loss, out.grads, out.logits
         grad_norm = optax.tree.norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        apply = finite if tables is None else finite & tables[0]
 
         def update(operands):
             state, grads, batch_stats = operands
@@ -162,9 +172,11 @@ def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, sche
         # finite step does not read and write every parameter and moment once more (a select
         # over the 107.5 M parameters and both moments took ~0.2 s of the paper step on CPU).
         # Under vmap (stacked variants) JAX turns it into that select, per variant.
-        params, batch_stats, opt_state = jax.lax.cond(finite, update, keep,
+        params, batch_stats, opt_state = jax.lax.cond(apply, update, keep,
                                                       (state, grads, out.batch_stats))
-        new_state = TrainState(step=state.step + 1, params=params, batch_stats=batch_stats,
+        # an overflowing batch is run again at grown capacities: as if it never ran
+        step = state.step + 1 if tables is None else state.step + tables[0].astype(state.step.dtype)
+        new_state = TrainState(step=step, params=params, batch_stats=batch_stats,
                                opt_state=opt_state)
         pred = jnp.argmax(logits, -1)
         hit = ((pred == batch.labels) & batch.valid & (batch.labels != ignore_label)).sum()
@@ -172,21 +184,50 @@ def make_train_step(model: SFPNet, optimizer: optax.GradientTransformation, sche
         metrics = {"loss": loss, "grad_norm": grad_norm, "finite": finite.astype(jnp.float32),
                    "lr": schedule(state.step), "voxels": counted.astype(jnp.float32),
                    "train_acc": jax.lax.psum(hit, AXIS) / jnp.maximum(counted, 1)}
+        if tables is not None:
+            metrics.update(tables_ok=tables[0].astype(jnp.float32), tables_needs=tables[1])
         return new_state, metrics
 
     def sharded(state, batch, rng, switches):
         batch = jax.tree_util.tree_map(lambda x: x[0], batch)   # this device's [1, ...] slice
+        tables = None
+        if capacities is not None:
+            from sfpnet_jax.sparse import device_tables  # noqa: PLC0415
+
+            batch, report = device_tables.assemble_voxel_batch(batch, capacities, ignore_label)
+            fits = device_tables.report_fits(report, capacities)
+            tables = (jax.lax.psum((~fits).astype(jnp.int32), AXIS) == 0,
+                      jax.lax.pmax(device_tables.report_vector(report), AXIS))
         if vmapped:
             # each entry's global index (its drop-path key): this device's share of the entries
             # is the block at its position on the entries axis
             local = state.step.shape[0]
             first = jax.lax.axis_index(ENTRY_AXIS) * local if ENTRY_AXIS in mesh.axis_names else 0
             entries = first + jnp.arange(local, dtype=jnp.int32)
-            return jax.vmap(device_step, in_axes=(0, None, None, 0, 0))(state, batch, rng, switches, entries)
-        return device_step(state, batch, rng, switches)
+            return jax.vmap(device_step, in_axes=(0, None, None, 0, 0, None))(state, batch, rng, switches,
+                                                                               entries, tables)
+        return device_step(state, batch, rng, switches, tables=tables)
 
     ent = entry_spec(mesh, vmapped)
     step = jax.shard_map(sharded, mesh=mesh, in_specs=(ent, P(AXIS), P(), ent),
                          out_specs=(ent, ent), check_vma=CHECK_VMA)
     return jax.jit(step, donate_argnums=(0,))
 
+
+
+def make_table_count(kernels, tile: int, mesh: Mesh):
+    """``count(voxel_batch) -> needs``, jit-compiled: the tables' counts of a
+    :class:`~sfpnet_jax.sparse.batch.VoxelBatch` with a leading device axis, each device
+    counting its own part (:func:`~sfpnet_jax.sparse.device_tables.count_tables`), the maximum
+    over devices (replicated: every process reads the same, so all choose the same capacities).
+    What the training loop sizes a device-tables step's capacities from."""
+    from sfpnet_jax.sparse import device_tables  # noqa: PLC0415
+
+    def sharded(batch):
+        batch = jax.tree_util.tree_map(lambda x: x[0], batch)
+        probe = device_tables.TableCapacities.uniform(kernels, batch.capacity, 1, tile)
+        report = device_tables.count_tables(batch.coords, batch.valid, probe, batch.num_frames)
+        return jax.lax.pmax(device_tables.report_vector(report), AXIS)
+
+    return jax.jit(jax.shard_map(sharded, mesh=mesh, in_specs=(P(AXIS),), out_specs=P(),
+                                 check_vma=CHECK_VMA))
