@@ -151,6 +151,7 @@ def _require(module: str, extra: str):
 
 _AOT_SCRIPT = textwrap.dedent("""\
     import json, sys, tempfile
+    import jax
     import numpy as np
     from experiments import common
     from sfpnet_jax.aot import compile as aot
@@ -176,15 +177,27 @@ _AOT_SCRIPT = textwrap.dedent("""\
     optimizer, schedule = make_optimizer(optimizer_config(config, 100))
     step = aot.train_step_report(target, model_cfg, optimizer, schedule, config.loss,
                                  info.ignore_label, batch)
-    out = tempfile.mkdtemp()
     layout = ex.layout_of(model_cfg, int(config.tile))
     prep = host.prepare(frames[0].points, layout, voxel_size=float(config.voxel_size), point_range=None)
-    ex.export_model(out, model_cfg, init_variables(model_cfg, 0), scanned=[prep],
-                    voxel_size=float(config.voxel_size), point_range=None,
-                    class_names=[str(i) for i in range(model_cfg.classes)], tile=int(config.tile),
-                    capacities=[prep.voxels[0] + 256], platforms=("cpu", platform), log=lambda *_: None)
-    buckets = aot.export_reports(target, out)
-    print("RESULT " + json.dumps({"step": step, "buckets": buckets}, default=str))
+    forms = ("host", "points") if platform == "cuda" else ("host",)
+    buckets = {}
+    for tables in forms:
+        out = tempfile.mkdtemp()
+        ex.export_model(out, model_cfg, init_variables(model_cfg, 0), scanned=[prep],
+                        voxel_size=float(config.voxel_size), point_range=None,
+                        class_names=[str(i) for i in range(model_cfg.classes)], tile=int(config.tile),
+                        capacities=[prep.voxels[0] + 256], platforms=("cpu", platform), tables=tables,
+                        log=lambda *_: None)
+        buckets[tables] = aot.export_reports(target, out)
+    result = {"step": step, "buckets": buckets["host"], "points_buckets": buckets.get("points")}
+    if platform == "cuda":           # the step that builds its tables (config.tables: auto on GPUs)
+        from sfpnet_jax.sparse import device_tables
+        vbatch = input_pipeline.packer(config, model_cfg, 1, False, info.ignore_label, tables="device")(
+            [vox(f, f.points, np.random.default_rng(0)) for f in frames])
+        caps = device_tables.TableCapacities.of_batch(jax.tree_util.tree_map(lambda x: x[0], batch))
+        result["device_step"] = aot.train_step_report(target, model_cfg, optimizer, schedule, config.loss,
+                                                      info.ignore_label, vbatch, capacities=caps)
+    print("RESULT " + json.dumps(result, default=str))
     """)
 
 
@@ -212,6 +225,14 @@ def test_default_train_step_and_export_compile_for_h100():
     assert step["loop_iterations"] == 0 and 0 < step["kernels"] < 4000, step
     (bucket,) = res["buckets"]
     assert "error" not in bucket and bucket["fits"] and bucket["kernels"] > 0, bucket
+    # the export from points (voxelization and tables inside) and the step that builds its
+    # tables: no loops either (the binary searches unrolled), a few hundred kernels more
+    (points,) = res["points_buckets"]
+    assert "error" not in points and points["fits"] and points["loop_iterations"] == 0, points
+    assert bucket["kernels"] < points["kernels"] < bucket["kernels"] + 1000, (bucket, points)
+    dstep = res["device_step"]
+    assert dstep["tables"] == "device" and dstep["fits"] and dstep["loop_iterations"] == 0, dstep
+    assert step["kernels"] < dstep["kernels"] < step["kernels"] + 1000, (step, dstep)
 
 
 @pytest.mark.slow

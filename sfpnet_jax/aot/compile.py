@@ -91,10 +91,11 @@ def _cost(compiled) -> dict | None:
 
 
 def train_step_report(target: str, model_cfg, optimizer, schedule, loss_cfg, ignore_label: int,
-                      host_batch) -> dict:
+                      host_batch, capacities=None) -> dict:
     """The training step of ``model_cfg`` (as :func:`make_train_step` builds it) on a host
     batch's shapes (``[1, ...]`` leading device axis, as the input pipeline packs it),
-    compiled for ``target``."""
+    compiled for ``target``. ``capacities``: the step that builds its tables
+    (``config.tables="device"``; ``host_batch`` is then a ``VoxelBatch``)."""
     from sfpnet_jax.model.sfpnet import Switches
     from sfpnet_jax.train.parallel import AXIS
     from sfpnet_jax.train.state import create_train_state
@@ -102,7 +103,8 @@ def train_step_report(target: str, model_cfg, optimizer, schedule, loss_cfg, ign
 
     mesh = target_mesh(target)
     model = create_model(model_cfg)
-    step = make_train_step(model, optimizer, schedule, loss_cfg, int(ignore_label), mesh)
+    step = make_train_step(model, optimizer, schedule, loss_cfg, int(ignore_label), mesh,
+                           capacities=capacities)
     state = jax.eval_shape(lambda: create_train_state(model_cfg, optimizer, 0))
     rep, data = NamedSharding(mesh, P()), NamedSharding(mesh, P(AXIS))
     args = (_abstract(state, rep), _abstract(host_batch, data),
@@ -112,8 +114,9 @@ def train_step_report(target: str, model_cfg, optimizer, schedule, loss_cfg, ign
     out.update(program="train_step", conv_impl=resolved.conv_impl, conv_chunk_bytes=resolved.conv_chunk_bytes,
                compute_dtype=model_cfg.compute_dtype, remat=model_cfg.remat,
                matmul_precision=resolved.resolved_matmul_precision,
-               rows=int(np.asarray(host_batch.levels[0].valid).size),
-               voxels=int(np.asarray(host_batch.levels[0].valid).sum()),
+               tables="host" if capacities is None else "device",
+               rows=int(np.asarray(host_batch.valid).size),
+               voxels=int(np.asarray(host_batch.valid).sum()),
                frames=int(np.asarray(host_batch.frame_valid).sum()) if hasattr(host_batch, "frame_valid") else None)
     return out
 
