@@ -18,6 +18,7 @@ from sfpnet_jax.official.convert import convert_state_dict
 from sfpnet_jax.official.state_dict import CheckpointMismatch, read_state_dict
 from sfpnet_jax.sparse import ops
 from sfpnet_jax.sparse.batch import FrameVoxels, build_batch
+from sfpnet_jax.sparse.capacity import repad, shape_signature
 from sfpnet_jax.train.state import init_variables
 
 @functools.lru_cache(maxsize=None)
@@ -110,7 +111,12 @@ def test_frame_alone_equals_frame_in_batch(small_setup):
     frames, batch, variables = small_setup
     both = apply(SMALL, variables, batch)
     for i, f in enumerate(frames):
-        alone_batch = build_batch([f], SMALL.kernels_per_level(), tile=32)
+        # alone in its batch (the other frame slot empty), re-padded to the two-frame batch's
+        # capacities as the training loop pads (capacity.repad): the one compiled forward of
+        # `batch` serves all three calls, and only the other frame's voxels differ
+        alone_batch = repad(build_batch([f], SMALL.kernels_per_level(), tile=32, num_frames=2), batch)
+        assert shape_signature(alone_batch) == shape_signature(batch)
+        assert int(np.asarray(alone_batch.valid).sum()) == len(f.coords)
         alone = apply(SMALL, variables, alone_batch)
         r_alone = rows_by_coords(alone_batch, 0, f.coords)
         r_both = rows_by_coords(batch, i, f.coords)
