@@ -206,9 +206,25 @@ def test_every_host_draw_has_the_distribution_of_its_flax_initializer():
     def ks_p(x, ref):
         return stats.ks_2samp(x.ravel(), ref.ravel()).pvalue
 
+    # The Flax draws depend only on the initializer (its code and closed-over values), its
+    # arguments (shape, dtype) and the 64 keys: parameters that share all three (~60 of the ~130)
+    # share one draw, which is computed once.
+    draws = {}
+
+    def flax_draws(fn, args, kwargs):
+        key = (getattr(fn, "__code__", fn), tuple(c.cell_contents for c in getattr(fn, "__closure__", None) or ()),
+               args, tuple(sorted(kwargs.items())))
+        try:
+            hash(key)
+        except TypeError:                                                          # not memoizable
+            key = object()
+        if key not in draws:
+            draws[key] = np.asarray(jax.vmap(lambda k: fn(k, *args, **kwargs))(keys))
+        return draws[key]
+
     for path, x in host.items():
         fn, args, kwargs = inits[path]
-        ref = np.asarray(jax.vmap(lambda k: fn(k, *args, **kwargs))(keys))       # [64, *shape]
+        ref = flax_draws(fn, args, kwargs)                                        # [64, *shape]
         assert ref.shape[1:] == x.shape and ref.dtype == x.dtype, path
         if np.all(ref == ref[:1]):                                                # a constant initializer
             np.testing.assert_array_equal(x, ref[0], err_msg=path)
