@@ -660,7 +660,9 @@ def export_model(out: str | pathlib.Path, cfg: SFPNetConfig, variables: Mapping[
     on the same kind of machine and JAX version loads them: no compile, no lowering) and filling
     ``out/xla_cache`` (JAX's persistent compilation cache, the fallback);
     ``tables``: ``device`` builds the neighbour tables inside each program (the runtime only
-    voxelizes and pads; :mod:`sfpnet_jax.deploy.host`), ``host`` takes them as inputs.
+    voxelizes and pads), ``points`` voxelizes inside it too (the runtime only checks and pads;
+    the grid is ``voxel_size`` and ``point_range``), ``host`` takes them as inputs
+    (:mod:`sfpnet_jax.deploy.host`).
 
     Everything is written into a temporary sibling folder (``.<out>.partial-*``) that is renamed
     to ``out`` at the end, so an export that fails or is interrupted leaves no folder that looks

@@ -128,7 +128,11 @@ class DeviceTables:
         counting program: the step's own are lower bounds past the first level that
         overflowed (that level's rows were cut), so growing by them could take a run per level."""
         needs = np.asarray(jax.device_get(self._count(batch)))
-        self.capacities = self._dt.grown_capacities(self.capacities, needs, self.policy)
+        grown = self._dt.grown_capacities(self.capacities, needs, self.policy)
+        if grown == self.capacities:        # the step and the count disagree: never loop on it
+            raise RuntimeError(f"device tables: the step reported an overflow that the counts "
+                               f"{needs.tolist()} do not show at capacities {self.capacities}")
+        self.capacities = grown
         self.regrown += 1
         return self.capacities
 
