@@ -4,7 +4,11 @@
 # bench_memory.py on the device (the paper step's compiled memory per lowering, and the step run
 # for real: peak device memory from memory_stats() and step time). Everything lands in $OUT
 # (logs and JSON); each part has its own time limit so that one hang does not take the rest.
-# SFPNET_DEVICE_CHECK_PARTS picks parts (default: tests,aot,sparse,train,memory,memory_remat; the
+# The tables part: the device table builder, the device voxelizer and the exports from points,
+# exact against the host on this device (their tests), then bench_tables.py: the builder here
+# against NumPy at ~30k and ~115k voxels, and Segmenter.segment() with host tables, device
+# tables and from points.
+# SFPNET_DEVICE_CHECK_PARTS picks parts (default: tests,aot,sparse,train,memory,memory_remat,tables; the
 # device tool's 600 s per call fits them when each stays under its limit, else run the parts in
 # two calls: SFPNET_DEVICE_CHECK_PARTS=tests,aot then =sparse,train,memory,memory_remat). The aot
 # part prints the device's peak memory and step time beside the deviceless prediction.
@@ -41,7 +45,7 @@ fi
 python -c "import jax; print(jax.__version__, jax.default_backend(), jax.devices())" \
     | tee -a "$OUT/machine.txt"
 
-parts="${SFPNET_DEVICE_CHECK_PARTS:-tests,aot,sparse,train,memory,memory_remat}"
+parts="${SFPNET_DEVICE_CHECK_PARTS:-tests,aot,sparse,train,memory,memory_remat,tables}"
 want() { [[ ",$parts," == *",$1,"* ]]; }
 
 if [ "$quick" = 1 ]; then
@@ -55,6 +59,10 @@ if [ "$quick" = 1 ]; then
         --impls scan,chunked --run --steps 1 --timeout 700 --json "$OUT/bench_memory.json"
     want memory_remat && part bench_memory_remat 900 python scripts/bench_memory.py --config default --points 30k:1 \
         --impls chunked --remat block --run --steps 1 --timeout 800 --json "$OUT/bench_memory_remat.json"
+    want tables && part tables_tests 600 python -m pytest -q -p no:cacheprovider tests/test_device_voxelize.py \
+        tests/test_device_tables.py -k "not vmap"
+    want tables && part bench_tables 900 python scripts/bench_tables.py --sizes 30k --repeats 1 \
+        --segmenter default --forms host,points --json "$OUT/bench_tables.json"
 else
     want tests && part flat_tests 100 python -m pytest -q -p no:cacheprovider tests/test_sparse_ops.py tests/test_sparse_perf_invariants.py -k flat
     want tests && part accel_tests 100 python -m pytest -q -p no:cacheprovider tests/test_accelerator_lowering.py
@@ -76,5 +84,12 @@ else
         --impls chunked --remat norm --run --steps 2 --timeout 190 --json "$OUT/bench_memory_remat.json"
     want memory_grouped && part bench_memory_grouped 150 python scripts/bench_memory.py --points 30k:1 \
         --impls grouped --run --steps 3 --timeout 140 --json "$OUT/bench_memory_grouped.json"
+    # exactness on this device: the device builder and voxelizer against the host's, the export
+    # from points against host tables (labels on every point)
+    want tables && part tables_tests 150 python -m pytest -q -p no:cacheprovider tests/test_device_voxelize.py \
+        tests/test_device_tables.py tests/test_deploy_points.py -m "not onnx"
+    # the builder on this device against NumPy, and segment() latency and host share per form
+    want tables && part bench_tables 240 python scripts/bench_tables.py --sizes 30k,115k --repeats 3 \
+        --segmenter default --export_platforms cuda --json "$OUT/bench_tables.json"
 fi
 exit $status
