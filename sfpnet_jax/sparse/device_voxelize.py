@@ -79,8 +79,9 @@ def grid_constants(voxel_size: float | Sequence[float], point_range: Sequence[fl
 def _divide(num: jax.Array, den: jax.Array) -> jax.Array:
     """``num / den`` with ``den`` broadcast, divided element by element as IEEE (and NumPy) do.
     XLA:CPU's simplifier rewrites a division by a broadcast (a constant, a scalar, a column)
-    into a multiplication by its reciprocal, which rounds differently (measured: ``35.3 / 0.1``
-    gives 352.99999999999994 divided, 353.0 by the reciprocal: another voxel). The divisor is
+    into a multiplication by its reciprocal (XLA:GPU's does for a constant), which rounds
+    differently (measured: ``35.3 / 0.1`` gives 352.99999999999994 divided, 353.0 by the
+    reciprocal: another voxel). The divisor is
     therefore made a value of the full shape (``den + 0 * num``; ``num`` is finite here), which
     no rule of the simplifier turns into a reciprocal."""
     return num / (den + 0.0 * num)
