@@ -176,24 +176,25 @@ def _join_voxelizer(vox_model, model, vox_names: Sequence[str]):
 
     g = vox_model.graph
     f32, f64 = onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE
-    casts = []
-    for v in g.input:
-        if v.type.tensor_type.elem_type == f64:
+
+    def narrowed(values, cast):
+        """Each float64 graph value of ``values`` made float32: the nodes use ``<name>__f64``
+        instead, and ``cast(name, wide)`` is the Cast node between the two."""
+        casts = []
+        for v in values:
+            if v.type.tensor_type.elem_type != f64:
+                continue
             wide = f"{v.name}__f64"
             for node in g.node:
                 node.input[:] = [wide if x == v.name else x for x in node.input]
-            casts.append(onnx.helper.make_node("Cast", [v.name], [wide], to=f64))
-            v.type.tensor_type.elem_type = f32
-    tail = []
-    for v in g.output:
-        if v.type.tensor_type.elem_type == f64:
-            wide = f"{v.name}__f64"
-            for node in g.node:
                 node.output[:] = [wide if x == v.name else x for x in node.output]
-                node.input[:] = [wide if x == v.name else x for x in node.input]
-            tail.append(onnx.helper.make_node("Cast", [wide], [v.name], to=f32))
+            casts.append(cast(v.name, wide))
             v.type.tensor_type.elem_type = f32
-    nodes = casts + list(g.node) + tail
+        return casts
+
+    head = narrowed(g.input, lambda name, wide: onnx.helper.make_node("Cast", [name], [wide], to=f64))
+    tail = narrowed(g.output, lambda name, wide: onnx.helper.make_node("Cast", [wide], [name], to=f32))
+    nodes = head + list(g.node) + tail
     del g.node[:]
     g.node.extend(nodes)
     # its intermediate values renamed apart from the main graph's (jax2onnx names both alike)
