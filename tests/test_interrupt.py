@@ -136,32 +136,42 @@ def test_normal_exit_leaves_no_shared_memory(full_run, tmp_path):
 
 
 ORPHAN_SCRIPT = r"""
-import multiprocessing as mp, sys, time
+import multiprocessing as mp, sys, threading, time
 sys.path.insert(0, {repo!r})
 from tests.test_train import tiny_config
 from sfpnet_jax.data import pipeline
 from sfpnet_jax.train import config as train_config
 
+
+def workers():
+    return [p.pid for p in mp.active_children() if "prefetch" in p.name]
+
+
 if __name__ == "__main__":
     cfg = tiny_config({cache!r}, num_workers=2)
     batches = pipeline.train_batches(train_config.make_dataset(cfg, "train"), cfg, train_config.model_config(cfg),
                                      1, 0)
-    next(batches)
-    print("WORKERS", *[p.pid for p in mp.active_children() if "prefetch" in p.name], flush=True)
+    if {starting!r}:            # the parent dies while its workers are still starting (importing JAX)
+        threading.Thread(target=lambda: next(batches), daemon=True).start()
+        while len(workers()) < 2:
+            time.sleep(0.01)
+    else:                       # the parent dies with its workers at work
+        next(batches)
+    print("WORKERS", *workers(), flush=True)
     time.sleep(600)
 """
 
 
-def test_workers_end_when_their_parent_is_killed(tmp_path):
-    """A parent killed with SIGKILL (it can stop nothing) leaves no worker running on."""
+@pytest.mark.parametrize("starting", [False, True], ids=["working", "starting"])
+def test_workers_end_when_their_parent_is_killed(tmp_path, starting):
+    """A parent killed with SIGKILL (it can stop nothing) leaves no worker running on, whether
+    its workers were at work or still starting (a worker that set itself up after its parent had
+    gone once took the new parent for its own and ran on for ever)."""
     script = tmp_path / "orphan.py"
-    script.write_text(ORPHAN_SCRIPT.format(repo=str(REPO), cache=str(tmp_path / "cache")))
-    # XLA's default LLVM level (2), which users run with: under the suite's -O0 (conftest, which
-    # the script imports through tests.test_train and which keeps a level already set) the
-    # orphaned workers outlived their parent past the deadline every time, at level 2 never
-    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "").replace(
-        "--xla_backend_optimization_level=0", "--xla_backend_optimization_level=2"))
-    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env)
+    script.write_text(ORPHAN_SCRIPT.format(repo=str(REPO), cache=str(tmp_path / "cache"), starting=starting))
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                         text=True)
+    pids: list[int] = []
     try:
         line = p.stdout.readline()
         assert line.startswith("WORKERS"), line
@@ -169,7 +179,7 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
         assert len(pids) == 2
         p.kill()
         p.wait(timeout=60)
-        # 90 s: on 2 cores busy with the rest of the suite, 30 s was once too short (passes alone in 9 s)
+        # 90 s: on 2 cores busy with the rest of the suite, a starting worker takes seconds to import JAX
         deadline = time.monotonic() + 90
         alive = pids
         while alive and time.monotonic() < deadline:
@@ -179,6 +189,9 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
+        for pid in pids:                 # never leave an orphan behind, even when the test fails
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)
 
 
 def _running(pid: int) -> bool:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import multiprocessing
 import os
 import signal
 import threading
@@ -263,26 +264,27 @@ def _ignore_interrupts(*_worker_info) -> None:
     _exit_with_parent()
 
 
-# How often a worker checks that its parent is alive (:func:`_exit_with_parent`).
-PARENT_POLL_S = 0.5
-
-
 def _exit_with_parent() -> None:
     """End this worker once its parent is gone: a parent killed with SIGKILL or by the OOM
     killer cannot stop its workers, which would otherwise run on as orphans. A daemon thread
-    checks every :data:`PARENT_POLL_S` that the worker still has its parent (an orphan is
-    re-parented) and exits the process when not.
+    waits on the parent's sentinel (``multiprocessing.parent_process()``: a pipe the parent
+    holds open, which the kernel closes when the parent ends) and exits the process then.
+
+    The sentinel, not a comparison of ``os.getppid()`` with its value at set-up: a worker still
+    starting when its parent was killed (a spawned worker imports JAX first: seconds on a busy
+    machine) saw the new parent at set-up, took it for its own and ran on for ever.
 
     Not the kernel's ``PR_SET_PDEATHSIG``: it fires when the *thread* that started the worker
     ends, and grain starts its workers from a thread of its own that ends when the pipeline is
     closed, so every close SIGKILLed the workers in the middle of their work, and the shared
     memory of the batches they were handing over was never unlinked (the "leaked
     shared_memory objects" at every exit)."""
-    parent = os.getppid()
+    parent = multiprocessing.parent_process()
+    if parent is None:                   # not a multiprocessing child: nobody to follow
+        return
 
     def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(PARENT_POLL_S)
+        parent.join()                    # returns once the parent has ended, at once if it has
         os._exit(1)
 
     threading.Thread(target=watch, name="sfpnet-exit-with-parent", daemon=True).start()
