@@ -28,7 +28,6 @@ import multiprocessing
 import os
 import signal
 import threading
-import time
 import traceback
 from typing import Any, Iterator, NamedTuple, Sequence
 
