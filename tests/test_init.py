@@ -190,7 +190,8 @@ def test_every_host_draw_has_the_distribution_of_its_flax_initializer():
     initializers, parameter by parameter: the two use different random streams (the host one is
     NumPy's by design: ``jax.jit(model.init)`` compiles a sampler per parameter), so the check is
     on distributions. Each parameter's Flax initializer (as its module declares it, so a changed
-    initializer in a module fails here) is drawn with 64 other keys at the parameter's shape;
+    initializer in a module fails here) is drawn with 64 other keys (4 to 64 for the largest)
+    at the parameter's shape;
     constant leaves (norm scale / shift) must be bit-equal, random ones must lie in the range of
     the Flax draws and pass a two-sample Kolmogorov-Smirnov test (p > 1e-4 for each of the ~130
     parameters; the draws are seeded, so the test is deterministic). A host bound off by a factor
@@ -207,24 +208,34 @@ def test_every_host_draw_has_the_distribution_of_its_flax_initializer():
         return stats.ks_2samp(x.ravel(), ref.ravel()).pvalue
 
     # The Flax draws depend only on the initializer (its code and closed-over values), its
-    # arguments (shape, dtype) and the 64 keys: parameters that share all three (~60 of the ~130)
-    # share one draw, which is computed once.
-    draws = {}
-
-    def flax_draws(fn, args, kwargs):
+    # arguments (shape, dtype) and the keys: parameters that share all three (~60 of the ~130)
+    # share one draw. A parameter is drawn with 64 keys, or with fewer (at least 4) where 64
+    # would pass 2M values (the large focal kernels: 64 x 790k values made the test's KS tests
+    # 20 s). All draws are one compiled program (one vmapped sampler per draw).
+    def draw_key(fn, args, kwargs):
         key = (getattr(fn, "__code__", fn), tuple(c.cell_contents for c in getattr(fn, "__closure__", None) or ()),
                args, tuple(sorted(kwargs.items())))
         try:
             hash(key)
         except TypeError:                                                          # not memoizable
-            key = object()
-        if key not in draws:
-            draws[key] = np.asarray(jax.vmap(lambda k: fn(k, *args, **kwargs))(keys))
-        return draws[key]
+            key = id(fn), args
+        return key
+
+    unique = {}
+    for path, x in host.items():
+        fn, args, kwargs = inits[path]
+        unique.setdefault(draw_key(fn, args, kwargs), (fn, args, kwargs, min(64, max(4, 2**21 // x.size))))
+    samplers = [(lambda k, fn=fn, args=args, kwargs=kwargs: fn(k, *args, **kwargs), n)
+                for fn, args, kwargs, n in unique.values()]
+    drawn = jax.jit(lambda keys: [jax.vmap(f)(keys[:n]) for f, n in samplers])(keys)
+    draws = dict(zip(unique, map(np.asarray, drawn)))
+
+    def flax_draws(fn, args, kwargs):
+        return draws[draw_key(fn, args, kwargs)]
 
     for path, x in host.items():
         fn, args, kwargs = inits[path]
-        ref = flax_draws(fn, args, kwargs)                                        # [64, *shape]
+        ref = flax_draws(fn, args, kwargs)                                        # [k, *shape]
         assert ref.shape[1:] == x.shape and ref.dtype == x.dtype, path
         if np.all(ref == ref[:1]):                                                # a constant initializer
             np.testing.assert_array_equal(x, ref[0], err_msg=path)
