@@ -103,18 +103,33 @@ def test_train_missing_root_and_bad_dataset(tmp_path):
 
 
 def test_absl_flag_errors_exit_2(tmp_path):
-    for args, msg in [(("--bogus=1",), "error: Unknown command line flag 'bogus'"),
-                      (("--num_devices=x",), "error: flag --num_devices=x"),
-                      (("--config.batch_size=x",), "error: flag --config.batch_size=x"),
-                      (("--config.nope=1",), "error: --config.nope: no such field 'nope'"),
-                      (("positional",), "error: unexpected arguments ['positional']")]:
-        p = _command("experiments.train", *args)
-        assert p.returncode == 2, (args, p.stderr[-2000:])
-        assert "Traceback" not in p.stderr and p.stderr.startswith(msg), (args, p.stderr)
+    """The real command line in a subprocess: an unknown flag, a missing required flag and
+    ``--help`` (the other flag errors go through the same wrapper in-process, below)."""
+    p = _command("experiments.train", "--bogus=1")
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr and p.stderr.startswith("error: Unknown command line flag 'bogus'"), p.stderr
     p = _command("experiments.make_synthetic", "--frames=3")  # a required flag missing
     assert p.returncode == 2 and "Traceback" not in p.stderr and "--out" in p.stderr, p.stderr
     p = _command("experiments.train", "--help")
     assert p.returncode == 0 and "--config" in p.stdout and "--dataset" in p.stdout
+
+
+@pytest.mark.parametrize("args,msg", [
+    (("--bogus=1",), "error: Unknown command line flag 'bogus'"),
+    (("--num_devices=x",), "error: flag --num_devices=x"),
+    (("--config.batch_size=x",), "error: flag --config.batch_size=x"),
+    (("--config.nope=1",), "error: --config.nope: no such field 'nope'"),
+    (("positional",), "error: unexpected arguments ['positional']"),
+])
+def test_flag_errors_are_one_line_and_exit_2(args, msg, tmp_path):
+    """absl's flag errors through the commands' wrapper, in-process: one error line, exit 2."""
+    from experiments import train
+
+    err = io.StringIO()
+    rc = run(lambda: train.main([*args, f"--workdir={tmp_path / 'never_written'}"]), stderr=err)
+    assert rc == 2, err.getvalue()
+    assert err.getvalue().startswith(msg) and len(err.getvalue().strip().splitlines()) == 1, err.getvalue()
+    assert "Traceback" not in err.getvalue() and not (tmp_path / "never_written").exists()
 
 
 @pytest.mark.parametrize("args,msg", [

@@ -204,6 +204,8 @@ def learn_config(cache: str):
         "val_split": "train", "eval_max_frames": 0})
 
 
+# the longest fast test was this one (80-120 s cold on 2 cores): CI runs it with the slow tests
+@pytest.mark.slow
 def test_training_learns(cache, tmp_path):
     """``train_and_evaluate`` reaches mIoU >= LEARN_MIOU within LEARN_STEPS steps, far above
     the commonest-class predictor (each training test elsewhere only checks 0 <= mIoU <= 1)."""
