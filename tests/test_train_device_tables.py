@@ -133,3 +133,94 @@ def test_device_tables_run_resumes_exactly(cache, tmp_path):
     b = {r["step"]: r["train/loss"] for r in read_jsonl(part / "metrics.jsonl") if "train/loss" in r}
     assert a == b and sorted(a) == [1, 2, 3, 4]
     chex.assert_trees_all_equal(rp.state.params, rf.state.params)
+
+
+TWO_DEVICE_SCRIPT = r"""
+import json, sys
+import jax, numpy as np
+jax.config.update("jax_default_matmul_precision", "highest")
+sys.path.insert(0, {repo!r})
+from tests.test_train import tiny_config
+from sfpnet_jax.data import pipeline as input_pipeline
+from sfpnet_jax.model.sfpnet import Switches
+from sfpnet_jax.sparse import device_tables
+from sfpnet_jax.train import config as config_lib, loop
+from sfpnet_jax.train.jit_cache import JitCache
+from sfpnet_jax.train.parallel import make_mesh, place, shard_batch
+from sfpnet_jax.train.state import create_train_state
+
+# Adam's eps 1e-4 (as the 1-vs-2-device test): a gradient that is zero up to rounding then moves
+# its parameter by ~lr * rounding / eps, not by a full lr step of either sign.
+cfg = tiny_config({cache!r}, tables="device", **{{"optimizer.eps": 1e-4}})
+info = config_lib.dataset_info(cfg)
+mcfg = config_lib.model_config(cfg, info)
+ds = config_lib.make_dataset(cfg, cfg.train_split)
+mesh = make_mesh(2)
+
+
+def first_batch(tables):
+    it = input_pipeline.train_batches(ds, cfg, mcfg, 2, 0, tables=tables)
+    batch = next(it)
+    it.close()
+    return shard_batch(batch, mesh)
+
+
+voxels, host_batch = first_batch("device"), first_batch("host")
+kernels, policy = mcfg.kernels_per_level(), input_pipeline.policy_from_config(cfg)
+optimizer = config_lib.make_optimizer_for(cfg, 4)[0]
+fresh = lambda: place(create_train_state(mcfg, optimizer, 0), mesh, False)
+steps, rng, switches = JitCache(), jax.random.PRNGKey(1), Switches.full(mcfg.focal_level)
+
+fitting = loop.DeviceTables(kernels, int(cfg.tile), policy, mesh)
+caps = fitting.fit(voxels)
+nl = len(caps.voxels)
+small = loop.DeviceTables(kernels, int(cfg.tile), policy, mesh, saved={{
+    "voxels": list(caps.voxels[:1]) + [max(1, v // 4) for v in caps.voxels[1:]],
+    "tiles": [max(1, t // 4) for t in device_tables.capacity_vector(caps)[nl:]], "tile": caps.tile}})
+out = {{}}
+for name, tables in (("fitting", fitting), ("small", small)):
+    state, metrics = loop._device_tables_step(steps, cfg, mcfg, 4, mesh, info.ignore_label, False, None, tables,
+                                              fresh(), voxels, rng, switches)
+    out[name] = (state, metrics)
+_, _, host_step = loop.train_step_of(steps, cfg, mcfg, 4, mesh, info.ignore_label, vmapped=False)
+out["host"] = host_step(fresh(), host_batch, rng, switches)
+
+leaves = lambda s: [np.asarray(x) for x in jax.tree_util.tree_leaves(jax.device_get((s.params, s.batch_stats)))]
+(sf, mf), (ss, ms), (sh, mh) = out["fitting"], out["small"], out["host"]
+res = dict(devices=int(mesh.devices.size), regrown=[fitting.regrown, small.regrown],
+           same_caps=small.capacities == fitting.capacities, steps=[int(sf.step), int(ss.step), int(sh.step)],
+           loss=[float(mf["loss"]), float(ms["loss"]), float(mh["loss"])],
+           rerun_bits=all(np.array_equal(a, b) for a, b in zip(leaves(ss), leaves(sf))),
+           host_max_abs=max(float(np.abs(a - b).max()) for a, b in zip(leaves(sf), leaves(sh))),
+           host_rel_l2=max(float(np.linalg.norm(a - b) / (np.linalg.norm(b) + 1e-30))
+                           for a, b in zip(leaves(sf), leaves(sh))))
+print("RESULT" + json.dumps(res))
+"""
+
+
+@pytest.mark.slow      # a 2-device subprocess compiling three train steps (~2-3 min on 2 cores)
+def test_two_devices_rerun_together_and_equal_host_tables(cache):
+    """On a 2-device mesh (each device its own frame and its own tables): an overflowing batch
+    is run again on both devices at grown capacities and equals, bit for bit, the step at
+    capacities that fit from the start; that step equals the host-tables step on the same
+    frames to rounding (the padded capacities differ, which moves float sums only)."""
+    import json
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    code = TWO_DEVICE_SCRIPT.format(repo=str(repo), cache=cache)
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    res = json.loads(done.stdout.split("RESULT")[-1])
+    assert res["devices"] == 2 and res["regrown"] == [0, 1] and res["same_caps"], res
+    assert res["steps"] == [1, 1, 1], res
+    assert res["rerun_bits"] and res["loss"][0] == res["loss"][1], res
+    assert res["loss"][0] == pytest.approx(res["loss"][2], rel=1e-6), res
+    # after one AdamW step at eps 1e-4: rounding of ~1e-7 in a gradient moves a parameter by
+    # ~lr * 1e-7 / eps = 3e-6 at most; measured 1.45e-7 (manual check, same frames and recipe)
+    assert res["host_max_abs"] < 1e-5, res
