@@ -2,6 +2,7 @@
 shared memory or semaphores from grain's worker processes, and the last checkpoint restores
 (the run resumes from it); a run that ends normally leaves nothing behind either."""
 
+import contextlib
 import os
 import pathlib
 import signal
@@ -171,7 +172,7 @@ def test_workers_end_when_their_parent_is_killed(tmp_path, starting):
     script.write_text(ORPHAN_SCRIPT.format(repo=str(REPO), cache=str(tmp_path / "cache"), starting=starting))
     p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                          text=True)
-    pids: list[int] = []
+    alive: list[int] = []
     try:
         line = p.stdout.readline()
         assert line.startswith("WORKERS"), line
@@ -181,7 +182,7 @@ def test_workers_end_when_their_parent_is_killed(tmp_path, starting):
         p.wait(timeout=60)
         # 90 s: on 2 cores busy with the rest of the suite, a starting worker takes seconds to import JAX
         deadline = time.monotonic() + 90
-        alive = pids
+        alive = list(pids)
         while alive and time.monotonic() < deadline:
             time.sleep(0.2)
             alive = [pid for pid in pids if _running(pid)]
@@ -189,8 +190,8 @@ def test_workers_end_when_their_parent_is_killed(tmp_path, starting):
     finally:
         if p.poll() is None:
             p.kill()
-        for pid in pids:                 # never leave an orphan behind, even when the test fails
-            if _running(pid):
+        for pid in alive:                # the orphans of a failed run: never leave them behind
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
 
 
