@@ -104,7 +104,8 @@ def test_train_missing_root_and_bad_dataset(tmp_path):
 
 def test_absl_flag_errors_exit_2(tmp_path):
     """The real command line in a subprocess: an unknown flag, a missing required flag and
-    ``--help`` (the other flag errors go through the same wrapper in-process, below)."""
+    ``--help`` (the other flag errors go through the same wrapper in-process:
+    test_config_validated_before_anything_runs)."""
     p = _command("experiments.train", "--bogus=1")
     assert p.returncode == 2, p.stderr[-2000:]
     assert "Traceback" not in p.stderr and p.stderr.startswith("error: Unknown command line flag 'bogus'"), p.stderr
@@ -120,19 +121,6 @@ def test_absl_flag_errors_exit_2(tmp_path):
     (("--config.batch_size=x",), "error: flag --config.batch_size=x"),
     (("--config.nope=1",), "error: --config.nope: no such field 'nope'"),
     (("positional",), "error: unexpected arguments ['positional']"),
-])
-def test_flag_errors_are_one_line_and_exit_2(args, msg, tmp_path):
-    """absl's flag errors through the commands' wrapper, in-process: one error line, exit 2."""
-    from experiments import train
-
-    err = io.StringIO()
-    rc = run(lambda: train.main([*args, f"--workdir={tmp_path / 'never_written'}"]), stderr=err)
-    assert rc == 2, err.getvalue()
-    assert err.getvalue().startswith(msg) and len(err.getvalue().strip().splitlines()) == 1, err.getvalue()
-    assert "Traceback" not in err.getvalue() and not (tmp_path / "never_written").exists()
-
-
-@pytest.mark.parametrize("args,msg", [
     (("--config.batch_size=0",), "error: config.batch_size=0: must be >= 1"),
     (("--config.num_epochs=-1",), "error: config.num_epochs=-1: must be >= 0"),
     (("--config.num_train_steps=-5",), "error: config.num_train_steps=-5: must be >= 0"),
@@ -141,8 +129,9 @@ def test_flag_errors_are_one_line_and_exit_2(args, msg, tmp_path):
     (("--config.dataset=nope",), "error: config.dataset='nope': unknown dataset 'nope'"),
 ])
 def test_config_validated_before_anything_runs(args, msg, tmp_path):
-    """In-process through the commands' wrapper (test_absl_flag_errors_exit_2 covers the
-    subprocess path): one error line, exit 2, nothing written."""
+    """absl's flag errors and the config's checks, in-process through the commands' wrapper
+    (test_absl_flag_errors_exit_2 covers the subprocess path): one error line, exit 2, nothing
+    written."""
     import io
 
     from experiments import train
