@@ -206,9 +206,16 @@ def app_run(main: Callable[[list[str]], int | None]) -> None:
         # complete checkpoint stays; a save in flight never replaces it half-written)
         # a KeyboardInterrupt raised inside a GC callback is dropped by Python: the handler
         # remembers the signal and the loops re-raise it at the next batch (sfpnet_jax.interrupt)
-        interrupt.install()
+        def installed_then_main() -> int | None:
+            try:
+                timeout = interrupt.stop_timeout_from_env()
+            except ValueError as e:
+                raise UsageError(str(e)) from None
+            interrupt.install(timeout)
+            return main(argv[1:])
+
         try:
-            return run(lambda: main(argv[1:]))
+            return run(installed_then_main)
         except KeyboardInterrupt:
             sys.stderr.write("\ninterrupted: stopped cleanly; rerun the same command to resume from the "
                              "last checkpoint\n")

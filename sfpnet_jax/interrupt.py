@@ -12,17 +12,43 @@ the hook that was there before), so a clean stop shows no traceback.
 Inside :func:`deferred` (taking a batch out of the input pipeline's shared memory, where an
 exception half-way would leave segments nobody unlinks) the first signal only records the
 request, and :func:`check` raises right after; a second signal raises at once.
+
+A stop never hangs for ever: the first signal also arms :func:`faulthandler.dump_traceback_later`.
+If the process is still there ``stop_timeout_s`` seconds later (:func:`install`; the commands
+read ``SFPNET_STOP_TIMEOUT_S``, default :data:`STOP_TIMEOUT_S`), it prints the stack of every thread to stderr, which shows where the
+shutdown waits, and exits with code 1. The grain workers then end with it
+(``sfpnet_jax.data.pipeline``). The limit is generous because a stop requested during an XLA
+compilation can only be served once the compilation returns.
 """
 
 from __future__ import annotations
 
 import contextlib
+import faulthandler
+import os
 import signal
 import sys
 from typing import Any, Iterator
 
 _requested: int | None = None
 _deferring = 0
+_stop_timeout = 0.0                     # set by install(); 0 = no watchdog (not installed)
+
+STOP_TIMEOUT_S = 600.0
+"""Seconds a requested stop may take before the stacks are printed and the process exits (1)."""
+
+
+def stop_timeout_from_env(environ=os.environ) -> float:
+    """``SFPNET_STOP_TIMEOUT_S`` (seconds; ``0`` turns the limit off), else :data:`STOP_TIMEOUT_S`.
+    Raises ``ValueError`` naming the variable for anything else."""
+    raw = environ.get("SFPNET_STOP_TIMEOUT_S", "")
+    try:
+        value = float(raw) if raw.strip() else STOP_TIMEOUT_S
+    except ValueError:
+        raise ValueError(f"SFPNET_STOP_TIMEOUT_S={raw!r} is not a number of seconds") from None
+    if not 0 <= value < float("inf"):
+        raise ValueError(f"SFPNET_STOP_TIMEOUT_S={raw!r} must be a finite number of seconds >= 0")
+    return value
 
 
 def handler(signum, frame) -> None:
@@ -31,6 +57,9 @@ def handler(signum, frame) -> None:
     global _requested
     again = _requested is not None
     _requested = int(signum)
+    if not again and _stop_timeout > 0:
+        # a watchdog thread in C: it runs even if every Python thread is blocked
+        faulthandler.dump_traceback_later(_stop_timeout, exit=True, file=sys.stderr)
     if _deferring and not again:
         return
     raise SignalInterrupt(f"signal {signum}")
@@ -40,9 +69,13 @@ class SignalInterrupt(KeyboardInterrupt):
     """The ``KeyboardInterrupt`` that :func:`handler` and :func:`check` raise for a signal."""
 
 
-def install() -> None:
+def install(stop_timeout_s: float = STOP_TIMEOUT_S) -> None:
     """Serve SIGINT and SIGTERM with :func:`handler` and silence the copies of its interrupt that
-    Python drops in GC callbacks and ``__del__`` (main thread only, like ``signal.signal``)."""
+    Python drops in GC callbacks and ``__del__`` (main thread only, like ``signal.signal``).
+    ``stop_timeout_s``: how long a requested stop may take before the watchdog prints every
+    thread's stack and exits (0: no limit)."""
+    global _stop_timeout
+    _stop_timeout = float(stop_timeout_s)
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
     if getattr(sys.unraisablehook, "_sfpnet_interrupt", False):
@@ -78,6 +111,8 @@ def check() -> None:
 
 
 def reset() -> None:
-    """Forget a received signal (in-process callers that go on after an interrupt)."""
+    """Forget a received signal (in-process callers that go on after an interrupt) and disarm
+    the stop watchdog."""
     global _requested
     _requested = None
+    faulthandler.cancel_dump_traceback_later()

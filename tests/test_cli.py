@@ -70,8 +70,8 @@ def test_every_command_uses_the_wrapper():
     assert not missing, f"commands without sfpnet_jax.cli.run(main): {missing}"
 
 
-def _command(*args, timeout=120):
-    env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
+def _command(*args, timeout=120, **environ):
+    env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu", **environ)
     return subprocess.run([sys.executable, "-m", *args], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=timeout)
 
@@ -103,8 +103,8 @@ def test_train_missing_root_and_bad_dataset(tmp_path):
 
 
 def test_absl_flag_errors_exit_2(tmp_path):
-    """The real command line in a subprocess: an unknown flag, a missing required flag and
-    ``--help`` (the other flag errors go through the same wrapper in-process:
+    """The real command line in a subprocess: an unknown flag, a missing required flag,
+    ``--help`` and a bad ``SFPNET_STOP_TIMEOUT_S`` (the other flag errors go through the same wrapper in-process:
     test_config_validated_before_anything_runs)."""
     p = _command("experiments.train", "--bogus=1")
     assert p.returncode == 2, p.stderr[-2000:]
@@ -113,6 +113,10 @@ def test_absl_flag_errors_exit_2(tmp_path):
     assert p.returncode == 2 and "Traceback" not in p.stderr and "--out" in p.stderr, p.stderr
     p = _command("experiments.train", "--help")
     assert p.returncode == 0 and "--config" in p.stdout and "--dataset" in p.stdout
+    p = _command("experiments.train", f"--workdir={tmp_path / 'never_written'}", SFPNET_STOP_TIMEOUT_S="soon")
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    assert p.stderr == "error: SFPNET_STOP_TIMEOUT_S='soon' is not a number of seconds\n", p.stderr
+    assert not (tmp_path / "never_written").exists()
 
 
 @pytest.mark.parametrize("args,msg", [

@@ -15,6 +15,7 @@ import pytest
 from tests.conftest import shared_dir
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+STOP_TIMEOUT_S = 150          # the interrupted commands' stop watchdog (SFPNET_STOP_TIMEOUT_S)
 
 
 def _train_command(workdir: pathlib.Path) -> list[str]:
@@ -29,7 +30,11 @@ def _train_command(workdir: pathlib.Path) -> list[str]:
 
 def _interrupt(cmd: list[str], sig: signal.Signals, whole_group: bool, workdir: pathlib.Path,
                cache: pathlib.Path, after_step: int) -> subprocess.CompletedProcess:
-    env = dict(os.environ, SFPNET_JAX_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1",
+    # A stop that hangs is printed, not just timed out: the command's own watchdog prints every
+    # thread's stack and exits (SFPNET_STOP_TIMEOUT_S, sfpnet_jax.interrupt); should that fail
+    # too, SIGABRT makes Python's faulthandler print them.
+    env = dict(os.environ, SFPNET_JAX_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1", PYTHONFAULTHANDLER="1",
+               SFPNET_STOP_TIMEOUT_S=str(STOP_TIMEOUT_S),
                JAX_COMPILATION_CACHE_DIR=str(REPO / ".pytest_cache" / "xla"))
     p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)
@@ -43,7 +48,15 @@ def _interrupt(cmd: list[str], sig: signal.Signals, whole_group: bool, workdir: 
         os.killpg(p.pid, sig)              # a terminal's Ctrl-C reaches every process of the group
     else:
         p.send_signal(sig)                 # a scheduler's or kill's SIGTERM: the parent alone
-    out, err = p.communicate(timeout=120)
+    try:
+        # a stop requested during an XLA compilation is served when it returns (cold, on 2 busy
+        # cores: a minute)
+        out, err = p.communicate(timeout=STOP_TIMEOUT_S + 90)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGABRT)
+        out, err = p.communicate(timeout=60)
+        pytest.fail(f"the run did not stop within {STOP_TIMEOUT_S + 90} s of {sig.name}; its threads:\n"
+                    f"{err[-12000:]}")
     return subprocess.CompletedProcess(cmd, p.returncode, out, err)
 
 
@@ -73,6 +86,45 @@ y = Other(); del y
     assert "raised again: signal 15" in done.stdout
     assert "signal 15" not in done.stderr and done.stderr.count("Exception ignored") == 1, done.stderr
     assert "ValueError: another unraisable error" in done.stderr
+
+
+def test_a_stop_that_hangs_prints_every_thread_and_exits():
+    """The stop watchdog: a stop requested while the main thread waits inside ``deferred`` for
+    something that never comes (a batch from a stuck worker) ends the process after the stop
+    timeout with exit code 1, and the stacks on stderr show where it waited."""
+    script = """
+import os, signal, threading, time
+from sfpnet_jax import interrupt
+interrupt.install(2.0)
+def wait_for_a_batch_that_never_comes():
+    threading.Event().wait()
+with interrupt.deferred():
+    os.kill(os.getpid(), signal.SIGINT)      # recorded, not raised: the section goes on
+    time.sleep(0.5)
+    print("still waiting", flush=True)
+    wait_for_a_batch_that_never_comes()
+print("not reached", flush=True)
+"""
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    took = time.monotonic() - t0
+    assert done.returncode == 1, (done.returncode, done.stderr)
+    assert done.stdout == "still waiting\n", done.stdout
+    assert "Timeout (0:00:02)!" in done.stderr and "wait_for_a_batch_that_never_comes" in done.stderr, done.stderr
+    assert 2.0 <= took < 60, took
+
+
+@pytest.mark.parametrize("value,message", [("soon", "is not a number of seconds"), ("-1", "must be a finite"),
+                                           ("inf", "must be a finite")])
+def test_stop_timeout_from_the_environment(value, message):
+    from sfpnet_jax import interrupt
+
+    assert interrupt.stop_timeout_from_env({}) == interrupt.STOP_TIMEOUT_S
+    assert interrupt.stop_timeout_from_env({"SFPNET_STOP_TIMEOUT_S": "0"}) == 0.0
+    assert interrupt.stop_timeout_from_env({"SFPNET_STOP_TIMEOUT_S": " 42.5 "}) == 42.5
+    with pytest.raises(ValueError, match=f"SFPNET_STOP_TIMEOUT_S='{value}' {message}"):
+        interrupt.stop_timeout_from_env({"SFPNET_STOP_TIMEOUT_S": value})
 
 
 @pytest.mark.slow
