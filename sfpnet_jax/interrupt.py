@@ -15,10 +15,10 @@ request, and :func:`check` raises right after; a second signal raises at once.
 
 A stop never hangs for ever: the first signal also arms :func:`faulthandler.dump_traceback_later`.
 If the process is still there ``stop_timeout_s`` seconds later (:func:`install`; the commands
-read ``SFPNET_STOP_TIMEOUT_S``, default :data:`STOP_TIMEOUT_S`), it prints the stack of every thread to stderr, which shows where the
-shutdown waits, and exits with code 1. The grain workers then end with it
-(``sfpnet_jax.data.pipeline``). The limit is generous because a stop requested during an XLA
-compilation can only be served once the compilation returns.
+read ``SFPNET_STOP_TIMEOUT_S``, default :data:`STOP_TIMEOUT_S`), it prints the stack of every
+thread to stderr, which shows where the shutdown waits, and exits with code 1. The grain
+workers then end with it (``sfpnet_jax.data.pipeline``). The limit is generous because a stop
+requested during an XLA compilation can only be served once the compilation returns.
 """
 
 from __future__ import annotations
