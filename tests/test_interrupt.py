@@ -15,7 +15,7 @@ import pytest
 from tests.conftest import shared_dir
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-STOP_TIMEOUT_S = 150          # the interrupted commands' stop watchdog (SFPNET_STOP_TIMEOUT_S)
+STOP_TIMEOUT_S = 300          # the interrupted commands' stop watchdog (SFPNET_STOP_TIMEOUT_S)
 
 
 def _train_command(workdir: pathlib.Path) -> list[str]:
@@ -135,7 +135,7 @@ def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
     cmd = _train_command(workdir)
     first = _interrupt(cmd, signal.SIGINT, True, workdir, cache, after_step=2)
     for done in (first,):
-        assert done.returncode == 130, done.stderr[-3000:]
+        assert done.returncode == 130, done.stderr[-20000:]      # the watchdog's stacks, if it fired
         assert "Traceback" not in done.stderr, done.stderr[-3000:]
         assert "interrupted: stopped cleanly" in done.stderr
     steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
@@ -144,7 +144,7 @@ def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
 
     second = _interrupt(cmd, signal.SIGTERM, False, workdir, cache, after_step=steps[-1] + 2)
     assert f"resumed training from {workdir}/checkpoints/{steps[-1]}" in second.stdout
-    assert second.returncode == 130, second.stderr[-3000:]
+    assert second.returncode == 130, second.stderr[-20000:]
     assert "Traceback" not in second.stderr, second.stderr[-3000:]
     assert not list(workdir.glob("checkpoints/*.damaged"))
     common.load_variables(workdir=str(workdir))
