@@ -279,3 +279,28 @@ def test_summary() -> None:
     assert buf.getvalue() == text + "\n"
     assert text.splitlines()[0] == "Done"
     assert "best mIoU : 0.6789" in text and "steps     : 1000" in text
+
+
+@pytest.mark.torch
+def test_tensorboard_writer_leaves_torch_unimported(tmp_path) -> None:
+    """tensorboardX imports torch whenever it is installed (3.6 s and ~240 MB in every training
+    run); the writer hides it from that import, and torch still imports afterwards."""
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO, importorskip_extra
+
+    importorskip_extra("torch", "the check means something only where torch is installed")
+    script = f"""
+import sys
+from sfpnet_jax.train.log_utils import create_default_writer
+with create_default_writer({str(tmp_path)!r}) as w:
+    w.write_scalars(1, {{"loss": 2.5}})
+print("torch imported:", "torch" in sys.modules)
+import torch
+print("torch afterwards:", torch.zeros(2).sum().item())
+"""
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.splitlines() == ["torch imported: False", "torch afterwards: 0.0"], done.stdout
+    assert [f for f in os.listdir(tmp_path) if f.startswith("events.out.tfevents")]

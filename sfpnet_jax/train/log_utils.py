@@ -119,13 +119,32 @@ class JsonlWriter(MetricWriter):
             self._file = None
 
 
+def _summary_writer_class():
+    """``tensorboardX.SummaryWriter``, imported without PyTorch unless this process has it already.
+
+    ``tensorboardX.writer`` imports ``torch`` at import time whenever it is installed (to accept
+    torch tensors), as it is for anyone who converts the authors' checkpoints: measured here,
+    ``import tensorboardX`` takes 3.6 s and 311 MB with torch installed against 0.9 s and 70 MB
+    without, on every training run. These writers only receive numbers, so torch is hidden from
+    that one import (``sys.modules['torch'] = None`` makes ``import torch`` fail as if absent)."""
+    if "tensorboardX" in sys.modules or "torch" in sys.modules:
+        from tensorboardX import SummaryWriter
+        return SummaryWriter
+    sys.modules["torch"] = None  # type: ignore[assignment]
+    try:
+        from tensorboardX import SummaryWriter
+    finally:
+        if sys.modules.get("torch", 0) is None:
+            del sys.modules["torch"]
+    return SummaryWriter
+
+
 class TensorBoardWriter(MetricWriter):
     """TensorBoard event files in ``logdir`` (tensorboardX); with ``resume_step=s`` TensorBoard
     drops the events of steps ``> s`` (``purge_step``). NaN/inf are written as they are."""
 
     def __init__(self, logdir: str | os.PathLike[str], resume_step: int | None = None) -> None:
-        from tensorboardX import SummaryWriter
-
+        SummaryWriter = _summary_writer_class()
         self._tb = SummaryWriter(os.fspath(logdir), purge_step=None if resume_step is None else resume_step + 1)
 
     def write_scalars(self, step: int, scalars: Mapping[str, Any]) -> None:
