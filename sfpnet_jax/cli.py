@@ -215,7 +215,12 @@ def app_run(main: Callable[[list[str]], int | None]) -> None:
             return main(argv[1:])
 
         try:
-            return run(installed_then_main)
+            try:
+                return run(installed_then_main)
+            except Exception as e:
+                if not interrupt.caused_by_signal(e):
+                    raise
+                raise KeyboardInterrupt(str(e)) from e   # a library's error wrapping the interrupt
         except KeyboardInterrupt:
             sys.stderr.write("\ninterrupted: stopped cleanly; rerun the same command to resume from the "
                              "last checkpoint\n")

@@ -11,7 +11,12 @@ the hook that was there before), so a clean stop shows no traceback.
 
 Inside :func:`deferred` (taking a batch out of the input pipeline's shared memory, where an
 exception half-way would leave segments nobody unlinks) the first signal only records the
-request, and :func:`check` raises right after; a second signal raises at once.
+request, and :func:`check` raises right after; a second signal raises at once. The training
+loop and the evaluator's steps run deferred: an interrupt raised in the middle of JAX's,
+orbax's or tensorboardX's own code (a pytree comparison inside JAX's C++, an asyncio loop of a
+checkpoint save, a queue's locks) can leave that library half-way, and JAX turns one raised
+inside a callback into a ``ValueError``; they stop at the next batch instead. Elsewhere, an
+error raised because of the interrupt counts as the interrupt (:func:`caused_by_signal`).
 
 A stop never hangs for ever: the first signal also arms :func:`faulthandler.dump_traceback_later`.
 If the process is still there ``stop_timeout_s`` seconds later (:func:`install`; the commands
@@ -108,6 +113,24 @@ def check() -> None:
     """Raise ``KeyboardInterrupt`` if a signal was received (and possibly swallowed)."""
     if _requested is not None:
         raise SignalInterrupt(f"signal {_requested}")
+
+
+def caused_by_signal(exc: BaseException) -> bool:
+    """Whether ``exc`` is, or was raised because of, a :class:`SignalInterrupt` (its
+    ``__cause__``/``__context__`` chain holds one) after a stop request. A library may turn
+    the interrupt raised inside a callback into its own error: JAX, when it lands in a
+    ``__lt__`` that sorts a pytree's dict keys, raises ``ValueError: Comparator raised exception
+    while sorting pytree dictionary keys`` from it (seen in the interrupt test)."""
+    if _requested is None:
+        return False
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, SignalInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
 
 
 def reset() -> None:

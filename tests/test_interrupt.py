@@ -115,6 +115,79 @@ print("not reached", flush=True)
     assert 2.0 <= took < 60, took
 
 
+WRAPPED_SCRIPT = r"""
+import dataclasses, os, signal, sys, time
+import jax, jax.numpy as jnp
+from sfpnet_jax.cli import app_run
+
+@dataclasses.dataclass(frozen=True)
+class Key:                            # a pytree dict key: JAX's C++ sorts the keys with __lt__
+    n: int
+    def __lt__(self, other):
+        if not getattr(Key, "sent", False):
+            Key.sent = True
+            os.kill(os.getpid(), signal.SIGINT)   # the handler runs inside this comparison
+            time.sleep(0.2)
+        return self.n < other.n
+
+def main(argv):
+    jax.jit(lambda d: d[Key(1)] + d[Key(2)])({Key(2): jnp.ones(2), Key(1): jnp.ones(2)})
+    print("not stopped", flush=True)
+
+app_run(main)
+"""
+
+
+def test_an_interrupt_that_a_library_wraps_still_stops_cleanly():
+    """A Ctrl-C whose interrupt JAX turns into ``ValueError: Comparator raised exception while
+    sorting pytree dictionary keys`` (it landed in the ``__lt__`` of a pytree's dict key, as in
+    a CI run of the interrupt test) stops the command as the interrupt it is: exit 130, the
+    clean-stop line, no traceback."""
+    done = subprocess.run([sys.executable, "-c", WRAPPED_SCRIPT], cwd=REPO, capture_output=True, text=True,
+                          timeout=120, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert done.returncode == 130, done.stderr[-3000:]
+    assert "interrupted: stopped cleanly" in done.stderr and "Traceback" not in done.stderr, done.stderr
+    assert "not stopped" not in done.stdout
+
+
+def test_caused_by_signal_follows_the_chain():
+    import jax
+    import jax.numpy as jnp
+
+    from sfpnet_jax import interrupt
+
+    class Key:
+        def __init__(self, n):
+            self.n = n
+
+        def __hash__(self):
+            return self.n
+
+        def __eq__(self, other):
+            return self.n == other.n
+
+        def __lt__(self, other):
+            interrupt.handler(signal.SIGINT, None)          # raises SignalInterrupt
+            return self.n < other.n
+
+    try:
+        assert not interrupt.caused_by_signal(ValueError("no request yet"))
+        with pytest.raises(ValueError, match="Comparator raised exception") as info:
+            jax.tree_util.tree_leaves({Key(2): jnp.ones(1), Key(1): jnp.ones(1)})
+        assert interrupt.caused_by_signal(info.value)       # JAX's error, raised from the interrupt
+        assert not interrupt.caused_by_signal(ValueError("unrelated"))
+        try:
+            try:
+                interrupt.check()
+            except KeyboardInterrupt as e:
+                raise RuntimeError("while handling") from e
+        except RuntimeError as e:
+            assert interrupt.caused_by_signal(e)
+    finally:
+        interrupt.reset()
+    assert not interrupt.caused_by_signal(info.value)       # no stop requested any more
+
+
 @pytest.mark.parametrize("value,message", [("soon", "is not a number of seconds"), ("-1", "must be a finite"),
                                            ("inf", "must be a finite")])
 def test_stop_timeout_from_the_environment(value, message):

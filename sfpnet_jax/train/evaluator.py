@@ -29,6 +29,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import PartitionSpec as P
 
+from sfpnet_jax import interrupt
 from sfpnet_jax.data import SkipLog
 from sfpnet_jax.data.pipeline import eval_batches
 from sfpnet_jax.errors import UserInputError
@@ -204,7 +205,8 @@ class Evaluator:
                 total += fetch(conf)
                 conf, pending = zeros(), 0
             traces = self.num_traces
-            conf = self._confusion_step(conf, variables, shard_batch(batch, self.mesh), switches)
+            with interrupt.deferred():       # a stop waits for the step's call (sfpnet_jax.interrupt)
+                conf = self._confusion_step(conf, variables, shard_batch(batch, self.mesh), switches)
             if self.num_traces != traces:
                 release_free_heap()      # after a compile (sfpnet_jax.train.heap)
             pending += labelled
@@ -246,8 +248,9 @@ class Evaluator:
         switches = self._place(self._switches(switches))
         variables = self._place(variables)
         for batch, idx, host in self._groups(dataset, votes, max_frames, skips):
-            out = self._probs_step(variables, shard_batch(batch, self.mesh), switches)
-            probs = np.asarray(multihost_utils.process_allgather(out, tiled=True))   # [D, (E,) P, K]
+            with interrupt.deferred():       # a stop waits for the step's call (sfpnet_jax.interrupt)
+                out = self._probs_step(variables, shard_batch(batch, self.mesh), switches)
+                probs = np.asarray(multihost_utils.process_allgather(out, tiled=True))   # [D, (E,) P, K]
             psample = np.asarray(host.point_sample)
             for d in range(ndev):
                 for s in range(fpd):

@@ -373,84 +373,88 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
     shapes_compiled = -1
     step = start
     try:
-        while step < end:
-            interrupt.check()                 # a Ctrl-C that Python dropped (sfpnet_jax.interrupt)
-            t0 = time.perf_counter()
-            host_batch = next(batches)
-            t1 = time.perf_counter()
-            wait_s += t1 - t0
-            batch = shard_batch(host_batch, mesh)
-            if device_tables is None:
-                state, metrics = train_step(state, batch, rng, switches)
-            else:
-                state, metrics = _device_tables_step(steps, config, model_cfg, num_steps, mesh, info.ignore_label,
-                                                     stacked, loss_cfg, device_tables, state, batch, rng,
-                                                     switches)
-            if step == start:                 # the compile: wait for it once, to time it
-                jax.block_until_ready(metrics)
-                first_step_s = time.perf_counter() - t1
-            if stabilize.num_shapes != shapes_compiled:   # this call compiled the step
-                shapes_compiled = stabilize.num_shapes
-                release_free_heap()           # the compiler's freed heap (sfpnet_jax.train.heap)
-            pending.append(metrics)
-            step += 1
-            eval_now = evaluator is not None and (
-                (step % spe == 0 and (step // spe) % int(config.eval_every_epochs) == 0) or step == num_steps)
-            save_now = ckpt is not None and (step % int(config.checkpoint_every_steps) == 0 or eval_now
-                                             or step == end)
-            log_now = step % log_every == 0 or step == end
-            if not (log_now or eval_now or save_now):
-                continue
-
-            # One host transfer for the steps since the last fetch.
-            host = jax.device_get(pending)
-            pending = []
-            for s, m in enumerate(host, start=step - len(host)):
-                finite = np.atleast_1d(np.asarray(m["finite"]) > 0)
-                if not stacked and not finite[0]:
-                    raise NonFiniteLoss(
-                        f"non-finite loss/gradient at step {s} (loss={m['loss']}, grad_norm={m['grad_norm']}); "
-                        f"the state was not updated by it and training stopped at step {step}; the last "
-                        f"good checkpoint is {workdir}/checkpoints/{ckpt.latest_step() if ckpt else None}")
-                skipped += ~finite
-                final_loss = np.where(finite, np.atleast_1d(m["loss"]), final_loss)
-                bar.update(s + 1, loss=float(np.nanmean(m["loss"])), lr=float(np.ravel(m["lr"])[0]),
-                           frames=config.batch_size)
-            if log_now:
-                now = time.perf_counter()
-                writer.write_scalars(step, _scalars(host[-1], names, "train")
-                                     | {"train/data_wait_s": wait_s, "train/step_s": now - t_log - wait_s})
-                wait_s, t_log = 0.0, now
-
-            scores = None
-            if eval_now:
-                variables = {"params": state.params, "batch_stats": state.batch_stats}
-                last_eval = evaluator.evaluate(variables, val_ds, switches=switches, skips=skips,
-                                               votes=int(config.tta_votes), max_frames=int(config.eval_max_frames))
-                if stacked:
-                    writer.write_scalars(step, {f"val/{k}/{n}": r[k] for n, r in zip(names, last_eval)
-                                                for k in ("miou", "macc", "oa")})
-                    if not quiet:
-                        print(f"\nstep {step}: val mIoU " + "  ".join(f"{n} {100 * r['miou']:.1f}"
-                                                                   for n, r in zip(names, last_eval)), flush=True)
+        # Signals only set a flag in here (sfpnet_jax.interrupt.deferred): the stop is served at
+        # the top of a step or when a batch is taken (the pipeline's check), never in the middle
+        # of JAX's, orbax's or tensorboardX's own code.
+        with interrupt.deferred():
+            while step < end:
+                interrupt.check()                 # a stop requested during the last step
+                t0 = time.perf_counter()
+                host_batch = next(batches)
+                t1 = time.perf_counter()
+                wait_s += t1 - t0
+                batch = shard_batch(host_batch, mesh)
+                if device_tables is None:
+                    state, metrics = train_step(state, batch, rng, switches)
                 else:
-                    scores = {k: last_eval[k] for k in ("miou", "macc", "oa")}
-                    writer.write_scalars(step, {f"val/{k}": v for k, v in scores.items()})
-                    if not (best["miou"] >= scores["miou"]):
-                        best = dict(scores, step=step)
-                    if not quiet:
-                        print(f"\nstep {step}: val mIoU {100 * scores['miou']:.1f}  mAcc "
-                              f"{100 * scores['macc']:.1f}  OA {100 * scores['oa']:.1f}", flush=True)
-            if save_now:
-                meta = {"epoch": step // spe, "step": step, "padded_shapes": stabilize.state_dict()}
-                if device_tables is not None:
-                    meta["table_capacities"] = device_tables.state_dict()
-                if stacked:
-                    meta.update(entries=names, skipped=skipped.tolist())
-                # every process, with the global (replicated) arrays: orbax writes one copy
-                ckpt.save(step, state, meta=meta, metrics=scores, force=True)
-        if ckpt:
-            ckpt.wait_until_finished()
+                    state, metrics = _device_tables_step(steps, config, model_cfg, num_steps, mesh, info.ignore_label,
+                                                         stacked, loss_cfg, device_tables, state, batch, rng,
+                                                         switches)
+                if step == start:                 # the compile: wait for it once, to time it
+                    jax.block_until_ready(metrics)
+                    first_step_s = time.perf_counter() - t1
+                if stabilize.num_shapes != shapes_compiled:   # this call compiled the step
+                    shapes_compiled = stabilize.num_shapes
+                    release_free_heap()           # the compiler's freed heap (sfpnet_jax.train.heap)
+                pending.append(metrics)
+                step += 1
+                eval_now = evaluator is not None and (
+                    (step % spe == 0 and (step // spe) % int(config.eval_every_epochs) == 0) or step == num_steps)
+                save_now = ckpt is not None and (step % int(config.checkpoint_every_steps) == 0 or eval_now
+                                                 or step == end)
+                log_now = step % log_every == 0 or step == end
+                if not (log_now or eval_now or save_now):
+                    continue
+
+                # One host transfer for the steps since the last fetch.
+                host = jax.device_get(pending)
+                pending = []
+                for s, m in enumerate(host, start=step - len(host)):
+                    finite = np.atleast_1d(np.asarray(m["finite"]) > 0)
+                    if not stacked and not finite[0]:
+                        raise NonFiniteLoss(
+                            f"non-finite loss/gradient at step {s} (loss={m['loss']}, grad_norm={m['grad_norm']}); "
+                            f"the state was not updated by it and training stopped at step {step}; the last "
+                            f"good checkpoint is {workdir}/checkpoints/{ckpt.latest_step() if ckpt else None}")
+                    skipped += ~finite
+                    final_loss = np.where(finite, np.atleast_1d(m["loss"]), final_loss)
+                    bar.update(s + 1, loss=float(np.nanmean(m["loss"])), lr=float(np.ravel(m["lr"])[0]),
+                               frames=config.batch_size)
+                if log_now:
+                    now = time.perf_counter()
+                    writer.write_scalars(step, _scalars(host[-1], names, "train")
+                                         | {"train/data_wait_s": wait_s, "train/step_s": now - t_log - wait_s})
+                    wait_s, t_log = 0.0, now
+
+                scores = None
+                if eval_now:
+                    variables = {"params": state.params, "batch_stats": state.batch_stats}
+                    last_eval = evaluator.evaluate(variables, val_ds, switches=switches, skips=skips,
+                                                   votes=int(config.tta_votes), max_frames=int(config.eval_max_frames))
+                    if stacked:
+                        writer.write_scalars(step, {f"val/{k}/{n}": r[k] for n, r in zip(names, last_eval)
+                                                    for k in ("miou", "macc", "oa")})
+                        if not quiet:
+                            print(f"\nstep {step}: val mIoU " + "  ".join(f"{n} {100 * r['miou']:.1f}"
+                                                                       for n, r in zip(names, last_eval)), flush=True)
+                    else:
+                        scores = {k: last_eval[k] for k in ("miou", "macc", "oa")}
+                        writer.write_scalars(step, {f"val/{k}": v for k, v in scores.items()})
+                        if not (best["miou"] >= scores["miou"]):
+                            best = dict(scores, step=step)
+                        if not quiet:
+                            print(f"\nstep {step}: val mIoU {100 * scores['miou']:.1f}  mAcc "
+                                  f"{100 * scores['macc']:.1f}  OA {100 * scores['oa']:.1f}", flush=True)
+                if save_now:
+                    meta = {"epoch": step // spe, "step": step, "padded_shapes": stabilize.state_dict()}
+                    if device_tables is not None:
+                        meta["table_capacities"] = device_tables.state_dict()
+                    if stacked:
+                        meta.update(entries=names, skipped=skipped.tolist())
+                    # every process, with the global (replicated) arrays: orbax writes one copy
+                    ckpt.save(step, state, meta=meta, metrics=scores, force=True)
+            if ckpt:
+                ckpt.wait_until_finished()
     finally:
         if ckpt:
             ckpt.close()
