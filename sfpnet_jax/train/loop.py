@@ -456,12 +456,14 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, *, entries: Sequence
             if ckpt:
                 ckpt.wait_until_finished()
     finally:
-        if ckpt:
-            ckpt.close()
-        bar.close()
-        writer.close()
-        batches.close()
-        raw.close()
+        # the closes run deferred too: a first signal waits for them, a second raises at once
+        with interrupt.deferred():
+            if ckpt:
+                ckpt.close()
+            bar.close()
+            writer.close()
+            batches.close()
+            raw.close()
     seconds = time.perf_counter() - t_start
     return TrainResult(state=fetch(state), steps=step, total_steps=num_steps, seconds=seconds,
                        first_step_s=first_step_s, skipped=skipped, final_loss=final_loss,
