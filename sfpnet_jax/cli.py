@@ -31,6 +31,7 @@ themselves once with glibc's malloc asking for transparent huge pages for its la
 
 from __future__ import annotations
 
+import gc
 import os
 import platform
 import sys
@@ -222,14 +223,25 @@ def app_run(main: Callable[[list[str]], int | None]) -> None:
                     raise
                 raise KeyboardInterrupt(str(e)) from e   # a library's error wrapping the interrupt
         except KeyboardInterrupt:
-            sys.stderr.write("\ninterrupted: stopped cleanly; rerun the same command to resume from the "
-                             "last checkpoint\n")
-            # Every ``finally`` has run (pipeline and checkpoints closed). Leave without the
-            # interpreter's teardown, which can crash (SIGSEGV, seen once in the interrupt test)
-            # while threads that the interrupted work started are still winding down.
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(INTERRUPTED_EXIT_CODE)
+            pass
+        # Out of the handler, the interrupt and its traceback are gone, and with them the frames
+        # of the stopped work and what their locals held.
+        sys.stderr.write("\ninterrupted: stopped cleanly; rerun the same command to resume from the "
+                         "last checkpoint\n")
+        # Every ``finally`` has run (pipeline and checkpoints closed). Leave without the
+        # interpreter's teardown, which can crash (SIGSEGV, seen once in the interrupt test)
+        # while threads that the interrupted work started are still winding down. That exit
+        # runs no finalizer either, so collect first: a multiprocessing queue or event of a
+        # closed pipeline that is still alive then would never unlink its named semaphores
+        # ("leaked semaphore objects" from the resource tracker, seen in CI). A further signal
+        # meanwhile only cuts the collection short.
+        try:
+            gc.collect()
+        except KeyboardInterrupt:
+            pass
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(INTERRUPTED_EXIT_CODE)
 
     app.run(interruptible, flags_parser=flags_parser)
 

@@ -200,6 +200,74 @@ def test_stop_timeout_from_the_environment(value, message):
         interrupt.stop_timeout_from_env({"SFPNET_STOP_TIMEOUT_S": value})
 
 
+SERVED_IN_PIPELINE_SCRIPT = r"""
+import gc, os, signal, sys
+from multiprocessing.synchronize import SemLock
+sys.path.insert(0, {repo!r})
+from tests.test_train import tiny_config
+from sfpnet_jax import interrupt
+from sfpnet_jax.data import pipeline
+from sfpnet_jax.train import config as train_config
+
+if __name__ == "__main__":
+    interrupt.install(0)
+    cfg = tiny_config({cache!r}, num_workers=2)
+    batches = pipeline.train_batches(train_config.make_dataset(cfg, "train"), cfg,
+                                     train_config.model_config(cfg), 1, 0)
+    next(batches)
+    try:
+        with interrupt.deferred():                   # the training loop's section
+            os.kill(os.getpid(), signal.SIGINT)      # recorded; served as the pipeline hands over
+            next(batches)
+    except KeyboardInterrupt:
+        # the interrupt (and its traceback) still alive, as when the command's handler exits;
+        # a semaphore with a name is one that only its finalizer unlinks
+        print("ALIVE", sum(isinstance(o, SemLock) and o._semlock.name is not None for o in gc.get_objects()),
+              flush=True)
+"""
+
+
+def test_a_stop_served_in_the_pipeline_releases_its_semaphores(tmp_path):
+    """A stop requested while the training loop waits for a batch is raised inside the input
+    pipeline's generator. Its closed grain iterator (queues and events: named semaphores) is
+    released and collected there, not kept alive by the interrupt's traceback until the command
+    exits without running finalizers (50 "leaked semaphore objects" in CI's interrupt test)."""
+    script = tmp_path / "served.py"
+    script.write_text(SERVED_IN_PIPELINE_SCRIPT.format(repo=str(REPO), cache=str(tmp_path / "cache")))
+    done = subprocess.run([sys.executable, str(script)], cwd=REPO, capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "ALIVE 0\n" in done.stdout, (done.stdout, done.stderr[-3000:])
+    assert "leaked" not in done.stderr, done.stderr[-3000:]
+
+
+HELD_BY_THE_INTERRUPT_SCRIPT = r"""
+import multiprocessing, os, signal, time
+from sfpnet_jax.cli import app_run
+
+def main(argv):
+    event = multiprocessing.get_context("spawn").Event()    # 5 named semaphores, held by this frame
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(30)
+
+if __name__ == "__main__":
+    app_run(main)
+"""
+
+
+def test_the_interrupted_exit_releases_what_the_stopped_frames_held(tmp_path):
+    """The command's exit after a stop (``os._exit``, no finalizers) first lets go of the
+    interrupt's traceback and collects: a multiprocessing object held by a stopped frame unlinks
+    its semaphores, and the resource tracker has nothing to report."""
+    script = tmp_path / "held.py"
+    script.write_text(HELD_BY_THE_INTERRUPT_SCRIPT)
+    done = subprocess.run([sys.executable, str(script)], cwd=REPO, capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert done.returncode == 130, done.stderr[-3000:]
+    assert "interrupted: stopped cleanly" in done.stderr and "Traceback" not in done.stderr, done.stderr
+    assert "leaked" not in done.stderr, done.stderr
+
+
 @pytest.mark.slow
 def test_ctrl_c_and_sigterm_stop_training_cleanly(tmp_path):
     from experiments import common

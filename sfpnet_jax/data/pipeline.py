@@ -338,11 +338,14 @@ def _iterate(ds) -> Iterator:
                     return
                 element = jax.tree_util.tree_map(_own_array, element)
             yield element
-    except Exception as e:
+    except (Exception, KeyboardInterrupt) as e:
         # A worker's error (e.g. a bad frame under on_bad_frame='raise'): the batches other
         # workers had already handed over stay alive in shared memory as long as the frames of
         # the exception's traceback (grain's, finished) hold them, i.e. until the command exits,
         # when the resource tracker reported them as leaked (48 segments for a 3-frame predict).
+        # A stop served here (Ctrl-C, SIGTERM) likewise: this frame's ``it`` kept the closed
+        # iterator's queues and events alive, whose named semaphores the command's exit, which
+        # runs no finalizers, never unlinked (50 "leaked semaphore objects", seen in CI).
         # Close, drop those frames' references and collect them now, unlinking on this thread
         # (grain would queue each unlink to a background thread that the exit may not wait for).
         _close(it)
